@@ -1,0 +1,38 @@
+# Set-up is idempotent: system libraries are installed only if missing, the virtual environment
+# is rebuilt only when setup.py changes.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+# libusb/libgomp: open3d's shared library; EGL + Mesa DRI: headless MuJoCo rendering.
+APT_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglx-mesa0
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+DEMO_PRESET ?= tabletop
+DEMO_FRAMES ?= 120
+DEMO_DATA   ?= data/$(DEMO_PRESET)
+
+.PHONY: setup system-packages demo test
+setup: system-packages $(VENV)/.installed
+
+system-packages:
+	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$missing; \
+	fi
+
+$(VENV)/.installed: setup.py
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+demo: setup
+	$(PY) tools/generate_scene.py --preset $(DEMO_PRESET) --frames $(DEMO_FRAMES) --out $(DEMO_DATA) --seed 0
+	@echo "scene written to $(DEMO_DATA)"
+
+test: setup
+	$(PY) -m pytest -q tests

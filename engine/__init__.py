@@ -1,0 +1,1 @@
+"""priormap engine: configs, datasets, state, mapper, meshing, library, evaluation, baselines."""

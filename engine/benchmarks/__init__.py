@@ -1,0 +1,1 @@
+"""Benchmarks behind `tools/benchmark.py <name>`: one module per subcommand with `main(argv)`."""

@@ -1,0 +1,1 @@
+"""Numerical kernels of priormap: Taichi (training/rendering), Warp (geometry), numpy references."""

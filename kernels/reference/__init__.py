@@ -1,0 +1,1 @@
+"""Plain-numpy float64 twins of every kernel: the specification the fast kernels are tested against."""

@@ -1,0 +1,1 @@
+"""Differentiable Taichi kernels: grid encoding, MLPs, volume rendering, losses, AdamW, resampling."""

@@ -1,0 +1,37 @@
+"""One Taichi runtime per process, initialised once with fixed options so the offline cache stays valid."""
+from __future__ import annotations
+
+import taichi as ti
+
+_initialised_backend: str | None = None
+
+
+class BackendUnavailable(RuntimeError):
+    """The requested backend cannot run on this machine."""
+
+
+def init(backend: str = "cpu") -> str:
+    """Initialise Taichi for `backend` ('cpu' -> x64, 'gpu' -> CUDA); idempotent.
+
+    Asking for a different backend after the first call is an error: Taichi cannot hold two archs,
+    and re-initialising would drop every allocated array.
+    """
+    global _initialised_backend
+    if backend not in ("cpu", "gpu"):
+        raise ValueError(f"backend must be 'cpu' or 'gpu', got {backend!r}")
+    if _initialised_backend is not None:
+        if _initialised_backend != backend:
+            raise BackendUnavailable(
+                f"Taichi already runs on {_initialised_backend!r}; cannot switch to {backend!r} in one process")
+        return backend
+    arch = ti.x64 if backend == "cpu" else ti.cuda
+    ti.init(arch=arch, offline_cache=True, default_fp=ti.f32, default_ip=ti.i32,
+            log_level=ti.WARN, device_memory_fraction=0.5 if backend == "gpu" else None)
+    if backend == "gpu" and ti.lang.impl.current_cfg().arch != ti.cuda:
+        raise BackendUnavailable("--backend gpu asked for CUDA, but Taichi found no CUDA device")
+    _initialised_backend = backend
+    return backend
+
+
+def current_backend() -> str | None:
+    return _initialised_backend

@@ -1,0 +1,1 @@
+"""Warp kernels: point clouds, box growth, reprojection checks, visibility culling, marching cubes."""

@@ -1,0 +1,26 @@
+"""Warp device selection from the project-wide backend name."""
+from __future__ import annotations
+
+import warp as wp
+
+_initialised = False
+
+
+class BackendUnavailable(RuntimeError):
+    """The requested backend cannot run on this machine."""
+
+
+def device(backend: str = "cpu") -> str:
+    """Warp device string for `backend` ('cpu' -> 'cpu', 'gpu' -> 'cuda:0'); initialises Warp once."""
+    global _initialised
+    if backend not in ("cpu", "gpu"):
+        raise ValueError(f"backend must be 'cpu' or 'gpu', got {backend!r}")
+    if not _initialised:
+        wp.config.quiet = True
+        wp.init()
+        _initialised = True
+    if backend == "gpu":
+        if not wp.is_cuda_available():
+            raise BackendUnavailable("--backend gpu asked for CUDA, but Warp found no CUDA device")
+        return "cuda:0"
+    return "cpu"
