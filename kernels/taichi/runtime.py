@@ -25,8 +25,10 @@ def init(backend: str = "cpu") -> str:
                 f"Taichi already runs on {_initialised_backend!r}; cannot switch to {backend!r} in one process")
         return backend
     arch = ti.x64 if backend == "cpu" else ti.cuda
-    ti.init(arch=arch, offline_cache=True, default_fp=ti.f32, default_ip=ti.i32,
-            log_level=ti.WARN, device_memory_fraction=0.5 if backend == "gpu" else None)
+    options = dict(offline_cache=True, default_fp=ti.f32, default_ip=ti.i32, log_level=ti.WARN)
+    if backend == "gpu":
+        options["device_memory_fraction"] = 0.5
+    ti.init(arch=arch, **options)
     if backend == "gpu" and ti.lang.impl.current_cfg().arch != ti.cuda:
         raise BackendUnavailable("--backend gpu asked for CUDA, but Taichi found no CUDA device")
     _initialised_backend = backend

@@ -1,0 +1,206 @@
+"""Pinhole camera geometry in the project's one convention (DESIGN §2), in numpy float64.
+
+OpenCV axes (x right, y down, z forward); poses are camera-to-world `T_wc`; depth is planar z in
+metres with 0 = invalid; pixel centres sit at integer coordinates, so pixel (u, v) looks along
+((u - cx) / fx, (v - cy) / fy, 1) in the camera frame. These functions are the reference the Warp
+and Taichi kernels are checked against, and what readers and evaluation use directly.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+RIGID_TOLERANCE = 1e-4
+"""Largest |R^T R - I| entry (and |det R - 1|) accepted as a rotation; poses stored as float32
+text (ScanNet writes 6 decimals) sit around 1e-6, a scaled or sheared matrix far above."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of an image of `width` x `height` pixels (integer pixel centres)."""
+
+    fx: float
+    """Focal length along x, pixels."""
+    fy: float
+    """Focal length along y, pixels."""
+    cx: float
+    """Principal point x, pixels (pixel centres at integers: 319.5 is the middle of 640 columns)."""
+    cy: float
+    """Principal point y, pixels."""
+    width: int
+    """Image width, pixels."""
+    height: int
+    """Image height, pixels."""
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+                    or not np.isfinite(value):
+                raise ValueError(f"intrinsics {name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"intrinsics fx, fy must be positive, got fx={self.fx}, fy={self.fy}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)) \
+                    or float(value) != int(value) or int(value) <= 0:
+                raise ValueError(f"intrinsics {name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+
+    @classmethod
+    def from_matrix(cls, K: np.ndarray, width: int, height: int) -> "Intrinsics":
+        """From a 3x3 (or the top-left of a 4x4) camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape not in ((3, 3), (4, 4)):
+            raise ValueError(f"camera matrix must be 3x3 or 4x4, got shape {K.shape}")
+        return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 3x3 camera matrix K (float64)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width): the numpy shape of an image taken with these intrinsics."""
+        return (self.height, self.width)
+
+    def scaled(self, factor: float) -> "Intrinsics":
+        """Intrinsics of the same camera with the image resized by `factor` (0.5 = half size).
+
+        Pixel edges scale, pixel centres do not: a centre at u maps to (u + 0.5) * factor - 0.5.
+        The new size is rounded to whole pixels; use factors that divide the size exactly.
+        """
+        if not np.isfinite(factor) or factor <= 0:
+            raise ValueError(f"scale factor must be positive and finite, got {factor!r}")
+        return Intrinsics(fx=self.fx * factor, fy=self.fy * factor,
+                          cx=(self.cx + 0.5) * factor - 0.5, cy=(self.cy + 0.5) * factor - 0.5,
+                          width=max(1, round(self.width * factor)), height=max(1, round(self.height * factor)))
+
+
+def check_rigid(T: np.ndarray, what: str) -> np.ndarray:
+    """Return `T` as float64 [4, 4] if it is a rigid transform; else raise ValueError naming `what`.
+
+    Rigid: finite, rotation block orthonormal within RIGID_TOLERANCE with determinant +1
+    (no reflection), last row exactly (0, 0, 0, 1).
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{what}: expected a 4x4 pose, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{what}: pose has non-finite entries (NaN or inf):\n{T}")
+    if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{what}: last row of the pose must be 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    orthonormality = float(np.abs(R.T @ R - np.eye(3)).max())
+    if orthonormality > RIGID_TOLERANCE:
+        raise ValueError(f"{what}: rotation block is not orthonormal (max |R^T R - I| = "
+                         f"{orthonormality:.3g} > {RIGID_TOLERANCE}); poses must be rigid, unscaled")
+    determinant = float(np.linalg.det(R))
+    if abs(determinant - 1.0) > RIGID_TOLERANCE:
+        raise ValueError(f"{what}: rotation determinant is {determinant:.6f}, not +1 (a reflection)")
+    return T
+
+
+def _camera_rays(intrinsics: Intrinsics, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Camera-frame directions with z = 1 through pixel coordinates (u, v): [N, 3]."""
+    u = np.asarray(u, dtype=np.float64).reshape(-1)
+    v = np.asarray(v, dtype=np.float64).reshape(-1)
+    if u.shape != v.shape:
+        raise ValueError(f"u and v must have the same number of entries, got {u.size} and {v.size}")
+    return np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
+                     np.ones_like(u)], axis=-1)
+
+
+def _check_pose(T_wc: np.ndarray) -> np.ndarray:
+    return check_rigid(T_wc, "T_wc")
+
+
+def backproject(depth: np.ndarray, intrinsics: Intrinsics, T_wc: np.ndarray | None = None,
+                mask: np.ndarray | None = None) -> np.ndarray:
+    """3D points [N, 3] (float64) of the valid pixels of a planar depth image [H, W] in metres.
+
+    Valid: depth finite and > 0, and `mask` true where given. Points come in row-major pixel
+    order, so `image[valid]` with the same `valid` lines up with them. Camera frame when `T_wc`
+    is None, else world frame.
+    """
+    depth = np.asarray(depth)
+    if depth.shape != intrinsics.shape:
+        raise ValueError(f"depth has shape {depth.shape}, intrinsics expect {intrinsics.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != depth.shape:
+            raise ValueError(f"mask has shape {mask.shape}, depth has {depth.shape}")
+        valid &= mask.astype(bool)
+    v, u = np.nonzero(valid)
+    points = _camera_rays(intrinsics, u, v) * depth[v, u].astype(np.float64)[:, None]
+    if T_wc is None:
+        return points
+    T_wc = _check_pose(T_wc)
+    return points @ T_wc[:3, :3].T + T_wc[:3, 3]
+
+
+def project(points_world: np.ndarray, intrinsics: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points [N, 3] into the camera: (uv [N, 2] pixels, z [N] planar depth, metres).
+
+    uv is NaN where z <= 0 (behind or on the camera plane); points outside the image keep their
+    coordinates, so callers test bounds themselves.
+    """
+    points_world = np.asarray(points_world, dtype=np.float64)
+    if points_world.ndim != 2 or points_world.shape[1] != 3:
+        raise ValueError(f"points must be [N, 3], got shape {points_world.shape}")
+    T_wc = _check_pose(T_wc)
+    R_wc, t_wc = T_wc[:3, :3], T_wc[:3, 3]
+    points_camera = (points_world - t_wc) @ R_wc  # R_wc^T (p - t), row-wise
+    z = points_camera[:, 2]
+    uv = np.full((points_world.shape[0], 2), np.nan)
+    in_front = z > 0
+    uv[in_front, 0] = intrinsics.fx * points_camera[in_front, 0] / z[in_front] + intrinsics.cx
+    uv[in_front, 1] = intrinsics.fy * points_camera[in_front, 1] / z[in_front] + intrinsics.cy
+    return uv, z
+
+
+def pixel_rays(intrinsics: Intrinsics, T_wc: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame rays through pixels (u, v): (origins [N, 3], directions [N, 3]), float64.
+
+    Directions are R_wc @ ((u - cx)/fx, (v - cy)/fy, 1), deliberately not unit length: the ray
+    parameter t then equals planar depth z, so origin + depth * direction is the surface point.
+    """
+    T_wc = _check_pose(T_wc)
+    directions = _camera_rays(intrinsics, u, v) @ T_wc[:3, :3].T
+    origins = np.broadcast_to(T_wc[:3, 3], directions.shape).copy()
+    return origins, directions
+
+
+def resample_to_intrinsics(image: np.ndarray, source: Intrinsics, target: Intrinsics, *,
+                           nearest: bool = False) -> np.ndarray:
+    """Resample an image taken with `source` intrinsics to what `target` intrinsics would see.
+
+    Both cameras must share optical centre and orientation (a registered colour/depth pair), so
+    target pixel u sees source pixel cx_s + (fx_s / fx_t) (u - cx_t), and likewise in v. Bilinear
+    (float32 out) or nearest (dtype kept, for label images); coordinates past the source image
+    clamp to its border pixels.
+    """
+    image = np.asarray(image)
+    if image.shape[:2] != source.shape:
+        raise ValueError(f"image has shape {image.shape[:2]}, source intrinsics expect {source.shape}")
+
+    def source_coordinates(size: int, f_s: float, c_s: float, f_t: float, c_t: float, count: int) -> np.ndarray:
+        return np.clip(c_s + (f_s / f_t) * (np.arange(count, dtype=np.float64) - c_t), 0.0, size - 1.0)
+
+    columns = source_coordinates(source.width, source.fx, source.cx, target.fx, target.cx, target.width)
+    rows = source_coordinates(source.height, source.fy, source.cy, target.fy, target.cy, target.height)
+    if nearest:
+        return image[np.floor(rows + 0.5).astype(np.int64)][:, np.floor(columns + 0.5).astype(np.int64)]
+    row0 = np.floor(rows).astype(np.int64)
+    col0 = np.floor(columns).astype(np.int64)
+    row1 = np.minimum(row0 + 1, source.height - 1)
+    col1 = np.minimum(col0 + 1, source.width - 1)
+    row_weight = (rows - row0).astype(np.float32).reshape((-1, 1) + (1,) * (image.ndim - 2))
+    col_weight = (columns - col0).astype(np.float32).reshape((1, -1) + (1,) * (image.ndim - 2))
+    values = image.astype(np.float32)
+    by_rows = values[row0] * (1 - row_weight) + values[row1] * row_weight
+    return by_rows[:, col0] * (1 - col_weight) + by_rows[:, col1] * col_weight

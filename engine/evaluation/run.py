@@ -1,0 +1,211 @@
+"""Evaluate a run folder written by `tools/reconstruct.py` against the scene's ground truth.
+
+Run folder: `config.json` (with `dataset.path`, `method`, `seed`), `meshes/obj_<id>.ply` (world
+frame), `scene.ply` (the background). Ground truth: the sequence's `scene.json` (objects with
+their world-frame GT meshes, `scene_mesh` = the background) read through `engine.datasets`.
+
+Object level: every GT object listed in scene.json is evaluated; one without a reconstructed
+mesh counts as fully incomplete (see `engine.evaluation.metrics`). A reconstructed
+`obj_<id>.ply` whose id is not a GT object is refused. Scene level: background plus every object,
+on both sides (GT scene mesh + GT objects against run scene.ply + run objects).
+"""
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from engine.evaluation.config import EvaluationConfig
+from engine.evaluation.metrics import (PROTOCOLS, EvaluationError, PreparedGT, all_metrics, has_surface,
+                                       mean_metrics)
+from engine.evaluation.visibility import SeenOracle
+
+OBJECT_MESH = re.compile(r"^obj_(\d+)\.ply$")
+
+
+def load_mesh(path: Path, what: str) -> trimesh.Trimesh:
+    """A triangle mesh from `path` (scenes concatenated), or EvaluationError naming the file."""
+    if not path.is_file():
+        raise EvaluationError(f"{what}: file not found: {path}")
+    try:
+        loaded = trimesh.load(path, process=False, force="mesh")
+    except Exception as error:  # trimesh raises many types for unreadable files
+        raise EvaluationError(f"{what}: cannot read mesh {path} ({type(error).__name__}: {error})") from error
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise EvaluationError(f"{what}: {path} holds no triangle mesh")
+    return loaded
+
+
+def read_run_config(run_dir: Path) -> dict:
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise EvaluationError(f"{run_dir} is not a run folder: {path} not found")
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise EvaluationError(f"{path}: cannot parse JSON ({error})") from error
+    dataset_path = config.get("dataset", {}).get("path") if isinstance(config.get("dataset"), dict) else None
+    if not isinstance(dataset_path, str) or not dataset_path:
+        raise EvaluationError(f"{path}: field 'dataset.path' (the input sequence folder) is missing")
+    return config
+
+
+def resolve_sequence_dir(gt_dir: Path, run_config: dict) -> Path:
+    """The sequence folder to evaluate against.
+
+    `gt_dir` is either a sequence folder (holds scene.json) or a scene folder holding several
+    sequences, in which case the one named like the run's `dataset.path` folder is used.
+    """
+    gt_dir = Path(gt_dir)
+    if (gt_dir / "scene.json").is_file():
+        return gt_dir
+    if not gt_dir.is_dir():
+        raise EvaluationError(f"ground truth folder not found: {gt_dir}")
+    sequence_name = Path(run_config["dataset"]["path"]).name
+    candidate = gt_dir / sequence_name
+    if (candidate / "scene.json").is_file():
+        return candidate
+    available = sorted(p.name for p in gt_dir.iterdir() if (p / "scene.json").is_file())
+    raise EvaluationError(f"{gt_dir}: no sequence '{sequence_name}' (the run's dataset.path is "
+                          f"{run_config['dataset']['path']}); sequences here: {available or 'none'}")
+
+
+def reconstructed_object_paths(run_dir: Path) -> dict[int, Path]:
+    mesh_dir = run_dir / "meshes"
+    if not mesh_dir.is_dir():
+        return {}
+    paths = {}
+    for path in sorted(mesh_dir.iterdir()):
+        match = OBJECT_MESH.match(path.name)
+        if match:
+            paths[int(match.group(1))] = path
+    return paths
+
+
+def _scene_mesh_path(sequence) -> Path | None:
+    path = getattr(sequence, "scene_mesh", None)
+    if path is None and (Path(sequence.path) / "scene.json").is_file():
+        from engine.datasets.scene_json import read_scene_json
+        path = read_scene_json(Path(sequence.path) / "scene.json").scene_mesh
+    return None if path is None else Path(path)
+
+
+def _concatenate(meshes: list[trimesh.Trimesh | None]) -> trimesh.Trimesh | None:
+    present = [m for m in meshes if has_surface(m)]
+    if not present:
+        return None
+    return trimesh.util.concatenate(present) if len(present) > 1 else present[0]
+
+
+def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConfig = EvaluationConfig(),
+                 *, progress=None) -> dict:
+    """Compute every metric of a run; returns the metrics.json dict (nothing is written here).
+
+    `progress(message)`, if given, is called with a line before each stage.
+    """
+    from engine.datasets import open_sequence
+
+    say = progress or (lambda message: None)
+    run_dir = Path(run_dir)
+    run_config = read_run_config(run_dir)
+    sequence_dir = resolve_sequence_dir(Path(gt_dir), run_config)
+    sequence = open_sequence(sequence_dir)
+    gt_objects = {info.instance_id: info for info in sequence.objects}
+    if not gt_objects:
+        raise EvaluationError(f"{sequence_dir / 'scene.json'}: lists no ground-truth objects")
+    for info in gt_objects.values():
+        if not Path(info.mesh).is_file():
+            raise EvaluationError(f"GT mesh of object {info.instance_id} ({info.name}) not found: {info.mesh}")
+    rec_paths = reconstructed_object_paths(run_dir)
+    unknown = sorted(set(rec_paths) - set(gt_objects))
+    if unknown:
+        raise EvaluationError(
+            f"{run_dir / 'meshes'}: reconstructed object id(s) {unknown} ({[rec_paths[i].name for i in unknown]}) "
+            f"are not ground-truth objects of {sequence_dir / 'scene.json'} (GT ids: {sorted(gt_objects)}); "
+            f"was the run made from this sequence?")
+
+    started = time.perf_counter()
+    say(f"preparing {len(gt_objects)} GT object meshes")
+    prepared = {
+        k: PreparedGT.from_mesh(load_mesh(Path(info.mesh), f"GT object {k} ({info.name})"),
+                                density_per_m2=config.object_density_per_m2, max_edge_m=config.object_face_max_edge_m,
+                                seed=config.seed + k, max_points=config.max_points,
+                                what=f"GT object {k} ({info.name})")
+        for k, info in sorted(gt_objects.items())}
+    reconstructions = {k: load_mesh(path, f"reconstructed object {k}") for k, path in rec_paths.items()}
+
+    oracle = SeenOracle(sequence, frame_stride=config.frame_stride)
+    say(f"culling unseen GT object points over {len(sequence)} frames (stride {config.frame_stride})")
+    masks = oracle.seen_many([prepared[k].visibility_queries() for k in prepared], config.tau_object_m)
+    frames_used = oracle.frames_used
+    visibility = {k: prepared[k].split_visibility(mask) for k, mask in zip(prepared, masks)}
+
+    say("object metrics")
+    per_object = {}
+    for k, gt in prepared.items():
+        info = gt_objects[k]
+        metrics = all_metrics(reconstructions.get(k), gt, visibility=visibility[k], thresholds_m=config.thresholds_m,
+                              density_per_m2=config.object_density_per_m2, seed=config.seed + k,
+                              max_points=config.max_points, what=f"reconstructed object {k}")
+        per_object[k] = {"name": info.name, "category": info.category, "reconstructed": k in reconstructions,
+                         "seen_gt_area_pct": _seen_area_pct(gt, visibility[k]), **metrics}
+    object_mean = {protocol: {part: mean_metrics({k: m[protocol][part] for k, m in per_object.items()},
+                                                 config.thresholds_m)
+                              for part in ("seen", "whole")}
+                   for protocol in PROTOCOLS}
+
+    scene = None
+    scene_path = _scene_mesh_path(sequence)
+    if config.evaluate_scene:
+        if scene_path is None:
+            say("no scene_mesh in scene.json: scene-level metrics skipped")
+        else:
+            say("scene metrics")
+            scene = _scene_metrics(run_dir, scene_path, prepared, reconstructions, sequence, config)
+
+    return {
+        "protocols": dict(PROTOCOLS),
+        "parts": {"seen": "GT culled to the parts seen in the input frames (ESLAM rule, tau below)",
+                  "whole": "whole GT meshes"},
+        "units": {"acc_cm": "cm", "comp_cm": "cm", "cr_*_pct": "% of GT points"},
+        "run": str(run_dir.resolve()),
+        "method": run_config.get("method"),
+        "seed": run_config.get("seed"),
+        "gt_sequence": str(sequence_dir.resolve()),
+        "config": {"thresholds_m": list(config.thresholds_m), "object_density_per_m2": config.object_density_per_m2,
+                   "scene_density_per_m2": config.scene_density_per_m2, "tau_object_m": config.tau_object_m,
+                   "tau_scene_m": config.tau_scene_m, "frame_stride": config.frame_stride,
+                   "frames_used_for_culling": frames_used, "object_face_max_edge_m": config.object_face_max_edge_m,
+                   "scene_face_max_edge_m": config.scene_face_max_edge_m, "seed": config.seed},
+        "objects": {str(k): v for k, v in per_object.items()},
+        "object_mean": object_mean,
+        "scene": scene,
+        "evaluation_time_s": time.perf_counter() - started,
+    }
+
+
+def _seen_area_pct(gt: PreparedGT, visibility) -> float:
+    return float(100.0 * np.mean(visibility.points)) if len(visibility.points) else 0.0
+
+
+def _scene_metrics(run_dir: Path, scene_path: Path, prepared: dict[int, PreparedGT],
+                   reconstructions: dict[int, trimesh.Trimesh], sequence, config: EvaluationConfig) -> dict:
+    gt_background = load_mesh(scene_path, "GT scene mesh")
+    gt_scene = _concatenate([gt_background] + [gt.mesh for gt in prepared.values()])
+    rec_background_path = run_dir / "scene.ply"
+    rec_background = load_mesh(rec_background_path, "reconstructed scene") if rec_background_path.is_file() else None
+    rec_scene = _concatenate([rec_background] + list(reconstructions.values()))
+    gt = PreparedGT.from_mesh(gt_scene, density_per_m2=config.scene_density_per_m2,
+                              max_edge_m=config.scene_face_max_edge_m, seed=config.seed,
+                              max_points=config.max_points, what="GT scene")
+    oracle = SeenOracle(sequence, frame_stride=config.frame_stride)
+    visibility = gt.split_visibility(oracle.seen(gt.visibility_queries(), config.tau_scene_m))
+    metrics = all_metrics(rec_scene, gt, visibility=visibility, thresholds_m=config.thresholds_m,
+                          density_per_m2=config.scene_density_per_m2, seed=config.seed,
+                          max_points=config.max_points, what="reconstructed scene")
+    return {"includes": "background + all objects", "background_reconstructed": rec_background is not None,
+            "seen_gt_area_pct": _seen_area_pct(gt, visibility), **metrics}

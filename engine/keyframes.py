@@ -1,0 +1,232 @@
+"""Keyframes: pixel data stored once per frame and shared by every object that references it.
+
+`FrameStore` keeps frames on the compute device in slots with reference counts: a slot lives while
+an object's keyframe buffer or the recent-frame window references it. Memory therefore grows with
+the number of distinct keyframes, not with objects x keyframes. `KeyframeBuffers` implements the
+vMAP policy per object and picks the keyframes each optimisation step samples rays from.
+"""
+
+import dataclasses
+
+import numpy as np
+import taichi as ti
+from scipy import ndimage
+
+from engine.config import KeyframeConfig, SamplingConfig
+
+
+@ti.kernel
+def _write_frame(store_rgb: ti.types.ndarray(dtype=ti.u8, ndim=4), store_depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                 store_instance: ti.types.ndarray(dtype=ti.i32, ndim=3), store_pose: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                 slot: ti.i32, rgb: ti.types.ndarray(dtype=ti.u8, ndim=3), depth: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                 instance: ti.types.ndarray(dtype=ti.i32, ndim=2), pose: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    for v, u in ti.ndrange(depth.shape[0], depth.shape[1]):
+        store_depth[slot, v, u] = depth[v, u]
+        store_instance[slot, v, u] = instance[v, u]
+        for c in ti.static(range(3)):
+            store_rgb[slot, v, u, c] = rgb[v, u, c]
+    for i, j in ti.ndrange(4, 4):
+        store_pose[slot, i, j] = pose[i, j]
+
+
+class FrameStore:
+    """Frames on the device, in reference-counted slots that are reused once released."""
+
+    def __init__(self, height: int, width: int, capacity: int = 8):
+        self.height, self.width = height, width
+        self.capacity = 0
+        self.refcount = np.zeros(0, np.int64)
+        self.frame_index = np.full(0, -1, np.int64)
+        self._allocate(capacity)
+
+    def _allocate(self, capacity: int) -> None:
+        old = None
+        if self.capacity:
+            old = [array.to_numpy() for array in self.arrays()]
+        self.rgb = ti.ndarray(ti.u8, (capacity, self.height, self.width, 3))
+        self.depth = ti.ndarray(ti.f32, (capacity, self.height, self.width))
+        self.instance = ti.ndarray(ti.i32, (capacity, self.height, self.width))
+        self.pose = ti.ndarray(ti.f32, (capacity, 4, 4))
+        if old is not None:
+            for array, host in zip(self.arrays(), old):
+                grown = np.zeros(array.shape, host.dtype)
+                grown[: host.shape[0]] = host
+                array.from_numpy(grown)
+        self.refcount = np.concatenate([self.refcount, np.zeros(capacity - self.capacity, np.int64)])
+        self.frame_index = np.concatenate([self.frame_index, np.full(capacity - self.capacity, -1, np.int64)])
+        self.capacity = capacity
+
+    def arrays(self):
+        return self.rgb, self.depth, self.instance, self.pose
+
+    def add(self, frame_index: int, rgb_u8: np.ndarray, depth: np.ndarray, instance: np.ndarray,
+            T_wc: np.ndarray) -> int:
+        """Upload one frame; returns its slot with a reference count of 0 (retain it to keep it)."""
+        free = np.flatnonzero(self.refcount == 0)
+        if free.size == 0:
+            self._allocate(max(8, 2 * self.capacity))
+            free = np.flatnonzero(self.refcount == 0)
+        slot = int(free[0])
+        _write_frame(*self.arrays(), slot, np.ascontiguousarray(rgb_u8, np.uint8),
+                     np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(instance, np.int32),
+                     np.ascontiguousarray(T_wc, np.float32))
+        self.frame_index[slot] = frame_index
+        return slot
+
+    def retain(self, slot: int) -> None:
+        self.refcount[slot] += 1
+
+    def release(self, slot: int) -> None:
+        if self.refcount[slot] <= 0:
+            raise RuntimeError(f"frame slot {slot} released more often than retained")
+        self.refcount[slot] -= 1
+
+    @property
+    def live_slots(self) -> int:
+        return int(np.count_nonzero(self.refcount > 0))
+
+    @property
+    def live_bytes(self) -> int:
+        """Bytes held by frames that are still referenced."""
+        per_frame = self.height * self.width * (3 + 4 + 4) + 64
+        return self.live_slots * per_frame
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"rgb": self.rgb.to_numpy(), "depth": self.depth.to_numpy(), "instance": self.instance.to_numpy(),
+                "pose": self.pose.to_numpy(), "refcount": self.refcount.copy(), "frame_index": self.frame_index.copy()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        capacity = int(state["refcount"].shape[0])
+        self.capacity, self.refcount, self.frame_index = 0, np.zeros(0, np.int64), np.full(0, -1, np.int64)
+        self._allocate(capacity)
+        for array, name in zip(self.arrays(), ("rgb", "depth", "instance", "pose")):
+            array.from_numpy(state[name])
+        self.refcount = state["refcount"].astype(np.int64).copy()
+        self.frame_index = state["frame_index"].astype(np.int64).copy()
+
+
+@dataclasses.dataclass
+class KeyframeRef:
+    slot: int
+    frame_index: int
+    box: tuple[int, int, int, int]
+    """Enlarged 2D box (u0, v0, u1, v1) of the object's mask in that frame, end exclusive."""
+
+
+def enlarged_boxes(instance: np.ndarray, ids, sampling: SamplingConfig) -> dict[int, tuple[int, int, int, int]]:
+    """Enlarged 2D box of each id's mask; ids absent from the image get no entry.
+
+    Id 0 (background) always gets the whole image: its mask term needs no box.
+    """
+    height, width = instance.shape
+    slices = ndimage.find_objects(np.where(instance > 0, instance, 0))
+    boxes = {}
+    for object_id in ids:
+        object_id = int(object_id)
+        if object_id == 0:
+            boxes[0] = (0, 0, width, height)
+            continue
+        if object_id > len(slices) or slices[object_id - 1] is None:
+            continue
+        rows, cols = slices[object_id - 1]
+        v0, v1, u0, u1 = rows.start, rows.stop, cols.start, cols.stop
+        du = int(round((u1 - u0) * sampling.box_enlarge_frac)) + sampling.box_enlarge_px
+        dv = int(round((v1 - v0) * sampling.box_enlarge_frac)) + sampling.box_enlarge_px
+        boxes[object_id] = (max(0, u0 - du), max(0, v0 - dv), min(width, u1 + du), min(height, v1 + dv))
+    return boxes
+
+
+class KeyframeBuffers:
+    """Per-object keyframe buffers (vMAP policy) over a shared `FrameStore`."""
+
+    def __init__(self, store: FrameStore, config: KeyframeConfig, seed: int):
+        self.store = store
+        self.config = config
+        self.seed = seed
+        self.buffers: dict[int, list[KeyframeRef]] = {}
+        self.visible_frames: dict[int, int] = {}
+        self.recent: list[tuple[int, int, dict[int, tuple[int, int, int, int]]]] = []
+        """(slot, frame_index, boxes of objects visible in it) of the latest frames."""
+
+    def interval(self, object_id: int) -> int:
+        return self.config.background_interval if object_id == 0 else self.config.object_interval
+
+    def add_frame(self, frame_index: int, slot: int, boxes: dict[int, tuple[int, int, int, int]]) -> list[int]:
+        """Register a stored frame for the objects visible in it; returns the ids that took it as a keyframe."""
+        self.store.retain(slot)
+        self.recent.append((slot, frame_index, boxes))
+        while len(self.recent) > self.config.recent_frames:
+            old_slot, _, _ = self.recent.pop(0)
+            self.store.release(old_slot)
+        taken = []
+        rng = np.random.default_rng([self.seed, frame_index, 17])
+        for object_id, box in sorted(boxes.items()):
+            count = self.visible_frames.get(object_id, 0)
+            self.visible_frames[object_id] = count + 1
+            if count % self.interval(object_id) != 0:
+                continue
+            buffer = self.buffers.setdefault(object_id, [])
+            ref = KeyframeRef(slot, frame_index, box)
+            self.store.retain(slot)
+            if len(buffer) < self.config.buffer_size:
+                buffer.append(ref)
+            else:
+                # Keep the first view; a random other one makes room so the buffer spans the video.
+                victim = 1 + int(rng.integers(len(buffer) - 1)) if len(buffer) > 1 else 0
+                self.store.release(buffer[victim].slot)
+                buffer[victim] = ref
+            taken.append(object_id)
+        return taken
+
+    def candidates(self, object_id: int) -> list[tuple[int, tuple[int, int, int, int]]]:
+        """(slot, box) of every frame the object may be sampled from now, the latest frame first."""
+        result, seen = [], set()
+        for slot, frame_index, boxes in reversed(self.recent):
+            if object_id in boxes:
+                result.append((slot, boxes[object_id]))
+                seen.add(frame_index)
+        for ref in self.buffers.get(object_id, []):
+            if ref.frame_index not in seen:
+                result.append((ref.slot, ref.box))
+                seen.add(ref.frame_index)
+        return result
+
+    def schedule(self, object_ids: list[int], per_step: int, frame_index: int, step: int):
+        """Keyframe slots [K, per_step] (-1 = unused) and boxes [K, per_step, 4] for one step.
+
+        The latest frame in which an object is visible is always used (it carries the newest
+        information); the rest are drawn without replacement from its buffer.
+        """
+        slots = np.full((len(object_ids), per_step), -1, np.int32)
+        boxes = np.zeros((len(object_ids), per_step, 4), np.int32)
+        rng = np.random.default_rng([self.seed, frame_index, step, 29])
+        for row, object_id in enumerate(object_ids):
+            options = self.candidates(object_id)
+            if not options:
+                continue
+            chosen = [options[0]]
+            rest = options[1:]
+            if rest:
+                picks = rng.choice(len(rest), size=min(per_step - 1, len(rest)), replace=False)
+                chosen += [rest[int(i)] for i in sorted(picks)]
+            for column, (slot, box) in enumerate(chosen):
+                slots[row, column] = slot
+                boxes[row, column] = box
+        return slots, boxes
+
+    def keyframe_count(self, object_id: int) -> int:
+        return len(self.buffers.get(object_id, []))
+
+    def state(self) -> dict:
+        return {
+            "buffers": {str(k): [dataclasses.astuple(ref) for ref in refs] for k, refs in self.buffers.items()},
+            "visible_frames": {str(k): v for k, v in self.visible_frames.items()},
+            "recent": [(slot, index, {str(k): list(v) for k, v in boxes.items()}) for slot, index, boxes in self.recent],
+        }
+
+    def load_state(self, state: dict) -> None:
+        self.buffers = {int(k): [KeyframeRef(int(s), int(f), tuple(int(x) for x in b)) for s, f, b in refs]
+                        for k, refs in state["buffers"].items()}
+        self.visible_frames = {int(k): int(v) for k, v in state["visible_frames"].items()}
+        self.recent = [(int(slot), int(index), {int(k): tuple(int(x) for x in v) for k, v in boxes.items()})
+                       for slot, index, boxes in state["recent"]]

@@ -1,0 +1,58 @@
+"""Float64 reference of the per-ray and per-object training losses (paper supplementary).
+
+Per ray: L_depth = M_gt |D_gt - D| / sqrt(V + eps) (only where D_gt > 0; sqrt(V + eps) is a
+stop-gradient constant, as in vMAP), L_col = M_gt sum_ch |C_gt - C|, L_mask = |M_gt - M|.
+Per object: loss_k = sum_r w_r (L_depth + lambda_col L_col + lambda_mask L_mask) / sum_r w_r
+(0 for an object without rays). The step's loss is sum_k loss_k, not a mean over objects, so one
+object's update does not depend on how many others share the batch (AdamW is scale-invariant in
+any case, up to its epsilon).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Runtime weights of the training loss (kernel arguments, not compile-time constants)."""
+
+    color_weight: float = 5.0
+    """lambda_col: weight of the L1 colour term (paper / vMAP)."""
+    mask_weight: float = 10.0
+    """lambda_mask: weight of the L1 mask (weight sum) term (paper / vMAP)."""
+    depth_variance_epsilon: float = 1e-4
+    """eps_v in m^2 added to the rendered depth variance before the square root. Once a ray's
+    weight collapses on one sample V -> 0 and 1/sqrt(V) would blow the depth term up; 1e-4 m^2
+    floors the normaliser at a 1 cm standard deviation (the near-surface samples' sigma is
+    5 cm / 3 = 1.7 cm), so a 1 cm depth error costs at most ~1, the scale of the colour term."""
+
+
+TERM_NAMES = ("depth", "color", "mask", "total")
+"""Columns of the per-object loss terms [K, 4]: weighted ray means of L_depth, L_col, L_mask
+(unscaled) and total = depth + lambda_col color + lambda_mask mask."""
+
+
+def ray_losses(color, depth, mask, variance, target_rgb, target_depth, target_mask, config: LossConfig):
+    """Per-ray (L_depth, L_col, L_mask) and their gradients (dC [R,3], dD [R], dM [R]) of
+    L_depth + lambda_col L_col + lambda_mask L_mask."""
+    sigma = np.sqrt(variance + config.depth_variance_epsilon)
+    valid_depth = (target_depth > 0.0).astype(np.float64)
+    depth_residual = target_depth - depth
+    loss_depth = valid_depth * target_mask * np.abs(depth_residual) / sigma
+    loss_color = target_mask * np.sum(np.abs(target_rgb - color), axis=1)
+    loss_mask = np.abs(target_mask - mask)
+    d_depth = -valid_depth * target_mask * np.sign(depth_residual) / sigma
+    d_color = -config.color_weight * target_mask[:, None] * np.sign(target_rgb - color)
+    d_mask = -config.mask_weight * np.sign(target_mask - mask)
+    return (loss_depth, loss_color, loss_mask), (d_color, d_depth, d_mask)
+
+
+def object_terms(losses, ray_weight, config: LossConfig) -> np.ndarray:
+    """[4] (depth, color, mask, total) weighted means over one object's rays."""
+    total_weight = float(np.sum(ray_weight))
+    if total_weight <= 0.0:
+        return np.zeros(4)
+    depth, color, mask = (float(np.sum(ray_weight * term)) / total_weight for term in losses)
+    return np.array([depth, color, mask, depth + config.color_weight * color + config.mask_weight * mask])

@@ -1,0 +1,330 @@
+"""Per-object voxel clouds and boxes from masked depth, float64 reference (the specification).
+
+Per frame (`integrate`):
+
+1. Pixel counts: an object (instance id != 0) counts in a frame only if at least
+   `min_mask_pixels` (100) pixels carry its id. Objects that never count get no slot.
+2. Back-projection: every pixel of a counted object with depth > 0 becomes a world point.
+3. Voxel cloud: points are grouped into cubic voxels of the object's current voxel size
+   (key = floor(p / voxel_size)). A voxel keeps its observation count, the sum of its points (its
+   point is their mean) and the number of distinct frames that saw it.
+4. Bound: an object's cloud never holds more than `max_voxels` voxels. If this frame's voxels
+   together with the stored ones would exceed it, the stored cloud is coarsened first (voxel size
+   doubled; 2x2x2 voxels merge: counts and sums add, the frame count is the maximum of the merged
+   ones, a lower bound on distinct frames), and the frame is voxelised again at the new size,
+   repeatedly until it fits. So the cloud stays bounded by lowering its resolution, never by
+   forgetting parts of the object.
+5. Robustness to stray mask pixels (the paper's first limitation): a voxel is *accepted* only if
+   it was seen in at least `min_frames` (2) distinct frames and has at least `min_neighbours` (1)
+   of its 26 neighbour voxels in the cloud. Salt noise in a mask lands on scattered surfaces
+   behind or around the object: such voxels are isolated and seen once, so they never reach the
+   box. Consequence: an object gets its first box on the second frame in which it counts.
+6. Boxes: the accepted voxel points, mapped to the object frame (x_obj = R x_world + t, identity
+   unless set with `set_object_frame`), drive `kernels.reference.boxes.grow_boxes`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kernels.reference.boxes import BOX_MARGIN, grow_boxes
+from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_label_image, as_pose, backproject
+
+NEIGHBOUR_OFFSETS = np.array(
+    [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
+    dtype=np.int64,
+)
+
+
+@dataclass(frozen=True)
+class ObjectCloudConfig:
+    """Settings of the per-object voxel clouds and boxes."""
+
+    voxel_size: float = 0.01
+    """Initial edge of a cloud voxel, metres; doubles for an object whose cloud would exceed max_voxels."""
+    max_voxels: int = 4096
+    """Most voxels one object's cloud holds (memory per object is fixed by it)."""
+    min_mask_pixels: int = 100
+    """A frame counts for an object only if its mask has at least this many pixels (paper: 100)."""
+    min_frames: int = 2
+    """A voxel reaches the box only if seen in at least this many distinct frames."""
+    min_neighbours: int = 1
+    """A voxel reaches the box only if at least this many of its 26 neighbour voxels are occupied."""
+    box_margin: float = BOX_MARGIN
+    """Fraction of the box extent added when a box grows (half on each side; paper: 10 %)."""
+    max_coarsenings: int = 16
+    """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
+
+    def __post_init__(self):
+        if not self.voxel_size > 0:
+            raise ValueError(f"voxel_size must be positive metres, got {self.voxel_size}")
+        if self.max_voxels < 8:
+            raise ValueError(f"max_voxels must be >= 8, got {self.max_voxels}")
+        if self.min_mask_pixels < 1 or self.min_frames < 1 or not 0 <= self.min_neighbours <= 26:
+            raise ValueError("min_mask_pixels, min_frames must be >= 1 and min_neighbours in [0, 26]")
+        if self.box_margin < 0:
+            raise ValueError(f"box_margin must be >= 0, got {self.box_margin}")
+
+
+@dataclass
+class GrowthReport:
+    """What one `integrate` call did."""
+
+    frame: int
+    """0-based index of the integrated frame (number of earlier `integrate` calls)."""
+    pixel_counts: dict[int, int]
+    """Mask pixels per instance id present in the frame (background excluded)."""
+    counted: np.ndarray
+    """Instance ids whose mask reached min_mask_pixels: their points were integrated (ascending)."""
+    grew: np.ndarray
+    """Instance ids whose box changed this frame, new boxes included: resample their grids."""
+    new_boxes: np.ndarray
+    """Instance ids that got their first box this frame (a subset of grew)."""
+    coarsened: np.ndarray
+    """Instance ids whose voxel size doubled this frame to stay within max_voxels."""
+
+
+@dataclass
+class VoxelCloud:
+    """One object's voxel cloud, voxels sorted by integer key (i, j, k)."""
+
+    voxel_size: float
+    keys: np.ndarray
+    """[N, 3] int64 voxel indices, key = floor(point / voxel_size)."""
+    points: np.ndarray
+    """[N, 3] float64 world points: mean of the observations in each voxel."""
+    observations: np.ndarray
+    """[N] int64 number of pixels that fell in the voxel over all frames."""
+    frames: np.ndarray
+    """[N] int64 distinct frames that saw the voxel (a lower bound after coarsening)."""
+    neighbours: np.ndarray
+    """[N] int64 occupied voxels among the 26 neighbours."""
+    accepted: np.ndarray
+    """[N] bool: passes the min_frames / min_neighbours rule, so it shapes the box."""
+
+
+@dataclass
+class ObjectBoxes:
+    """All objects' boxes, in slot order."""
+
+    instance_ids: np.ndarray
+    """[K] int64."""
+    lower: np.ndarray
+    """[K, 3] float64 box minimum in the object frame (NaN where has_box is False)."""
+    upper: np.ndarray
+    """[K, 3] float64 box maximum in the object frame."""
+    has_box: np.ndarray
+    """[K] bool: False until the object has accepted voxels."""
+    rotation: np.ndarray
+    """[K, 3, 3] world -> object rotation R (x_obj = R x_world + t)."""
+    translation: np.ndarray
+    """[K, 3] world -> object translation t."""
+
+
+def sort_cloud(cloud: VoxelCloud) -> VoxelCloud:
+    """The same cloud with voxels in lexicographic key order (for comparisons and determinism)."""
+    order = np.lexsort((cloud.keys[:, 2], cloud.keys[:, 1], cloud.keys[:, 0]))
+    return VoxelCloud(
+        cloud.voxel_size, cloud.keys[order], cloud.points[order], cloud.observations[order],
+        cloud.frames[order], cloud.neighbours[order], cloud.accepted[order],
+    )
+
+
+@dataclass
+class _Object:
+    instance_id: int
+    voxel_size: float
+    keys: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    observations: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sums: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    neighbours: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    lower: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    upper: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    has_box: bool = False
+
+
+def _group(keys: np.ndarray, *values: np.ndarray):
+    """Unique key rows and, per unique row, the sum of each value array."""
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    sums = []
+    for value in values:
+        total = np.zeros((len(unique),) + value.shape[1:], dtype=value.dtype)
+        np.add.at(total, inverse, value)
+        sums.append(total)
+    return unique, inverse, sums
+
+
+def _merge_keys(old_keys: np.ndarray, new_keys: np.ndarray) -> int:
+    """Number of distinct voxels in the union of two key sets."""
+    if len(old_keys) == 0:
+        return len(new_keys)
+    return len(np.unique(np.concatenate([old_keys, new_keys]), axis=0))
+
+
+def _count_neighbours(keys: np.ndarray) -> np.ndarray:
+    occupied = {tuple(key) for key in keys.tolist()}
+    counts = np.zeros(len(keys), np.int64)
+    for offset in NEIGHBOUR_OFFSETS.tolist():
+        shifted = keys + np.asarray(offset)
+        counts += np.fromiter((tuple(key) in occupied for key in shifted.tolist()), bool, len(keys))
+    return counts
+
+
+class ReferenceObjectClouds:
+    """Numpy twin of `kernels.warp.pointcloud.ObjectClouds` (same API, same results)."""
+
+    def __init__(self, config: ObjectCloudConfig = ObjectCloudConfig()):
+        self.config = config
+        self._objects: list[_Object] = []
+        self._slot_of_id: dict[int, int] = {}
+        self._frame = 0
+
+    @property
+    def instance_ids(self) -> np.ndarray:
+        return np.array([obj.instance_id for obj in self._objects], dtype=np.int64)
+
+    def integrate(self, depth, instance, intrinsics, T_wc) -> GrowthReport:
+        depth = as_depth(depth)
+        instance = as_label_image(instance, depth.shape, "instance")
+        camera = as_intrinsics(intrinsics)
+        pose = as_pose(T_wc)
+        histogram = np.bincount(instance.reshape(-1), minlength=1)
+        present = np.flatnonzero(histogram)
+        pixel_counts = {int(i): int(histogram[i]) for i in present if i != 0}
+        counted = np.array(
+            sorted(i for i, n in pixel_counts.items() if n >= self.config.min_mask_pixels), dtype=np.int64
+        )
+        for instance_id in counted:
+            if int(instance_id) not in self._slot_of_id:
+                self._slot_of_id[int(instance_id)] = len(self._objects)
+                self._objects.append(_Object(int(instance_id), self.config.voxel_size))
+
+        points, flat = backproject(depth, camera, pose)
+        ids_of_points = instance.reshape(-1)[flat]
+        coarsened, grew, new_boxes = [], [], []
+        for instance_id in counted:
+            obj = self._objects[self._slot_of_id[int(instance_id)]]
+            object_points = points[ids_of_points == instance_id]
+            if len(object_points) == 0:
+                continue
+            if self._add_points(obj, object_points):
+                coarsened.append(int(instance_id))
+            had_box = obj.has_box
+            if self._update_box(obj):
+                grew.append(int(instance_id))
+                if not had_box:
+                    new_boxes.append(int(instance_id))
+        report = GrowthReport(
+            self._frame, pixel_counts, counted,
+            np.array(grew, np.int64), np.array(new_boxes, np.int64), np.array(coarsened, np.int64),
+        )
+        self._frame += 1
+        return report
+
+    def _add_points(self, obj: _Object, points: np.ndarray) -> bool:
+        coarsened = False
+        for _ in range(self.config.max_coarsenings + 1):
+            frame_keys = np.floor(points / obj.voxel_size).astype(np.int64)
+            unique, _, (count, sums) = _group(frame_keys, np.ones(len(points), np.int64), points)
+            if _merge_keys(obj.keys, unique) <= self.config.max_voxels:
+                break
+            self._coarsen(obj)
+            coarsened = True
+        else:
+            raise RuntimeError(
+                f"object {obj.instance_id}: cloud still exceeds max_voxels after "
+                f"{self.config.max_coarsenings} coarsenings"
+            )
+        all_keys = np.concatenate([obj.keys, unique])
+        merged, inverse, (observations, total, frames) = _group(
+            all_keys,
+            np.concatenate([obj.observations, count]),
+            np.concatenate([obj.sums, sums]),
+            np.concatenate([obj.frames, np.ones(len(unique), np.int64)]),
+        )
+        obj.keys, obj.observations, obj.sums, obj.frames = merged, observations, total, frames
+        obj.neighbours = _count_neighbours(merged)
+        return coarsened
+
+    @staticmethod
+    def _coarsen(obj: _Object) -> None:
+        obj.voxel_size *= 2.0
+        if len(obj.keys) == 0:
+            return
+        keys, inverse, (observations, sums) = _group(obj.keys // 2, obj.observations, obj.sums)
+        frames = np.zeros(len(keys), np.int64)
+        np.maximum.at(frames, inverse, obj.frames)
+        obj.keys, obj.observations, obj.sums, obj.frames = keys, observations, sums, frames
+        obj.neighbours = _count_neighbours(keys)
+
+    def _accepted(self, obj: _Object) -> np.ndarray:
+        return (obj.frames >= self.config.min_frames) & (obj.neighbours >= self.config.min_neighbours)
+
+    def _update_box(self, obj: _Object) -> bool:
+        accepted = self._accepted(obj)
+        if not accepted.any():
+            return False
+        points = obj.sums[accepted] / obj.observations[accepted, None]
+        in_object = points @ obj.rotation.T + obj.translation
+        lower, upper, grew = grow_boxes(
+            obj.lower[None], obj.upper[None], np.array([obj.has_box]),
+            in_object.min(axis=0)[None], in_object.max(axis=0)[None], np.array([True]),
+            np.array([0.5 * obj.voxel_size]), self.config.box_margin,
+        )
+        obj.lower, obj.upper = lower[0], upper[0]
+        obj.has_box = obj.has_box or bool(grew[0])
+        return bool(grew[0])
+
+    def set_object_frame(self, instance_id: int, rotation, translation) -> None:
+        """Use x_obj = rotation @ x_world + translation for this object's box; rebuilds its box."""
+        obj = self._objects[self._slot(instance_id)]
+        obj.rotation, obj.translation = check_object_frame(rotation, translation)
+        obj.has_box = False
+        obj.lower, obj.upper = np.full(3, np.nan), np.full(3, np.nan)
+        self._update_box(obj)
+
+    def _slot(self, instance_id: int) -> int:
+        try:
+            return self._slot_of_id[int(instance_id)]
+        except KeyError:
+            raise KeyError(f"instance id {instance_id} has no cloud (it never had >= "
+                           f"{self.config.min_mask_pixels} mask pixels in a frame)") from None
+
+    def voxel_size(self, instance_id: int) -> float:
+        return self._objects[self._slot(instance_id)].voxel_size
+
+    def cloud(self, instance_id: int) -> VoxelCloud:
+        obj = self._objects[self._slot(instance_id)]
+        return sort_cloud(VoxelCloud(
+            obj.voxel_size, obj.keys.copy(), obj.sums / np.maximum(obj.observations, 1)[:, None],
+            obj.observations.copy(), obj.frames.copy(), obj.neighbours.copy(), self._accepted(obj),
+        ))
+
+    def boxes(self) -> ObjectBoxes:
+        objs = self._objects
+        return ObjectBoxes(
+            self.instance_ids,
+            np.array([o.lower for o in objs]).reshape(-1, 3),
+            np.array([o.upper for o in objs]).reshape(-1, 3),
+            np.array([o.has_box for o in objs], bool),
+            np.array([o.rotation for o in objs]).reshape(-1, 3, 3),
+            np.array([o.translation for o in objs]).reshape(-1, 3),
+        )
+
+
+def check_object_frame(rotation, translation) -> tuple[np.ndarray, np.ndarray]:
+    """Validated world -> object rotation [3, 3] and translation [3], float64."""
+    pose = np.eye(4)
+    rotation = np.asarray(rotation, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    if rotation.shape != (3, 3) or translation.shape != (3,):
+        raise ValueError(f"object frame: expected rotation [3, 3] and translation [3], got "
+                         f"{rotation.shape} and {translation.shape}")
+    pose[:3, :3], pose[:3, 3] = rotation, translation
+    as_pose(pose, "object frame (world -> object)")
+    return rotation.copy(), translation.copy()

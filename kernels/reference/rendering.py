@@ -1,0 +1,57 @@
+"""Float64 reference of occupancy volume rendering (paper supplementary, "Volume rendering details").
+
+w_i = o_i prod_{j<i} (1 - o_j);  C = sum w c,  D = sum w t,  M = sum w,  V = sum w (t - D)^2.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def composite(occupancy: np.ndarray, rgb: np.ndarray, t: np.ndarray):
+    """(C [R,3], D [R], M [R], V [R], w [R,S]) from occupancy [R,S], rgb [R,S,3], depths t [R,S]."""
+    transmittance = np.cumprod(np.concatenate([np.ones_like(occupancy[:, :1]), 1.0 - occupancy[:, :-1]], axis=1),
+                               axis=1)
+    weights = occupancy * transmittance
+    color = np.sum(weights[:, :, None] * rgb, axis=1)
+    depth = np.sum(weights * t, axis=1)
+    mask = np.sum(weights, axis=1)
+    variance = np.sum(weights * (t - depth[:, None]) ** 2, axis=1)
+    return color, depth, mask, variance, weights
+
+
+def composite_backward(occupancy, rgb, t, d_color, d_depth, d_mask):
+    """(d_occupancy [R,S], d_rgb [R,S,3]) for gradients of C, D, M (V is not differentiated).
+
+    dL/do_i = T_i (g_i - A_{i+1}), g_i = dL/dw_i, A_i = g_i o_i + (1 - o_i) A_{i+1}: no division by 1 - o.
+    """
+    _, _, _, _, weights = composite(occupancy, rgb, t)
+    transmittance = np.cumprod(np.concatenate([np.ones_like(occupancy[:, :1]), 1.0 - occupancy[:, :-1]], axis=1),
+                               axis=1)
+    g = np.sum(d_color[:, None, :] * rgb, axis=2) + d_depth[:, None] * t + d_mask[:, None]
+    d_occupancy = np.zeros_like(occupancy)
+    suffix = np.zeros(occupancy.shape[0])
+    for i in range(occupancy.shape[1] - 1, -1, -1):
+        d_occupancy[:, i] = transmittance[:, i] * (g[:, i] - suffix)
+        suffix = g[:, i] * occupancy[:, i] + (1.0 - occupancy[:, i]) * suffix
+    d_rgb = weights[:, :, None] * d_color[:, None, :]
+    return d_occupancy, d_rgb
+
+
+def unit_cube_interval(origin_cube: np.ndarray, direction_cube: np.ndarray):
+    """(t_near, t_far, hit) of rays x(t) = o + t d against [0,1]^3 (slab test), t_near clamped to >= 0."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / direction_cube
+        t0 = (0.0 - origin_cube) * inverse
+        t1 = (1.0 - origin_cube) * inverse
+    parallel = direction_cube == 0.0
+    inside_slab = (origin_cube >= 0.0) & (origin_cube <= 1.0)
+    lo = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), np.minimum(t0, t1))
+    hi = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), np.maximum(t0, t1))
+    t_near = np.maximum(np.max(lo, axis=-1), 0.0)
+    t_far = np.min(hi, axis=-1)
+    return t_near, t_far, t_far > t_near
+
+
+def uniform_samples(t_near: np.ndarray, t_far: np.ndarray, n: int) -> np.ndarray:
+    """n midpoints of equal sub-intervals of [t_near, t_far] per ray ([R, n]); no sample sits on a face."""
+    return t_near[:, None] + (np.arange(n) + 0.5)[None, :] / n * (t_far - t_near)[:, None]

@@ -1,0 +1,110 @@
+"""Float64 reference of one training step's loss and gradients, and of render-only and point queries.
+
+This is the specification of `kernels/taichi/model.py`. Arrays follow the kernels' layout
+(K objects, R rays per object, S samples per ray): params `grid_shape/grid_color [K, G]`,
+`mlp_geometry [K, Pg]`, `mlp_color [K, Pc]`, `world_to_cube [K, 3, 4]`; rays `ray_origin,
+ray_dir [K, R, 3]`, `sample_t [K, R, S]`, `target_rgb [K, R, 3]`, `target_depth, target_mask,
+ray_weight [K, R]`. Sample positions are x = origin + t dir (dir unnormalised), then
+x_cube = A x + b; samples outside the closed unit cube have occupancy 0.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from kernels.reference import encoding, losses, mlp, rendering
+from kernels.spec import ModelSpec
+
+PARAM_NAMES = ("grid_shape", "grid_color", "mlp_geometry", "mlp_color")
+
+
+def to_cube(world_to_cube: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """x_cube = A x + b for points [..., 3] of one object."""
+    return points @ world_to_cube[:, :3].T + world_to_cube[:, 3]
+
+
+def field(spec: ModelSpec, params: dict, k: int, x_cube: np.ndarray, with_cache: bool = False):
+    """Occupancy [P] and rgb [P, 3] of object k at cube points [P, 3] (0 outside the cube)."""
+    inside = encoding.inside_unit_cube(x_cube)
+    emb_shape = encoding.embedding(spec, params["grid_shape"][k], x_cube)
+    emb_color = encoding.embedding(spec, params["grid_color"][k], x_cube)
+    occupancy, geometry_inputs = mlp.forward(params["mlp_geometry"][k], spec.geometry_widths, emb_shape)
+    rgb, color_inputs = mlp.forward(params["mlp_color"][k], spec.color_widths, emb_color)
+    occupancy = np.where(inside, occupancy[:, 0], 0.0)
+    rgb = np.where(inside[:, None], rgb, 0.0)
+    if with_cache:
+        return occupancy, rgb, (inside, geometry_inputs, color_inputs)
+    return occupancy, rgb
+
+
+def training_step(spec: ModelSpec, params: dict, rays: dict, config: losses.LossConfig,
+                  with_gradients: bool = True):
+    """(terms [K, 4], rendered dict of C/D/M/V per ray, gradients dict of [K, n] per parameter group)."""
+    num_objects, num_rays, num_samples = rays["sample_t"].shape
+    terms = np.zeros((num_objects, 4))
+    rendered = {"rgb": np.zeros((num_objects, num_rays, 3)), "depth": np.zeros((num_objects, num_rays)),
+                "mask": np.zeros((num_objects, num_rays)), "variance": np.zeros((num_objects, num_rays))}
+    grads = {name: np.zeros_like(np.asarray(params[name], dtype=np.float64)) for name in PARAM_NAMES}
+    for k in range(num_objects):
+        t = np.asarray(rays["sample_t"][k], dtype=np.float64)
+        points = rays["ray_origin"][k][:, None, :] + t[:, :, None] * rays["ray_dir"][k][:, None, :]
+        x_cube = to_cube(np.asarray(params["world_to_cube"][k], dtype=np.float64), points.reshape(-1, 3))
+        occupancy, rgb, (inside, geometry_inputs, color_inputs) = field(spec, params, k, x_cube, with_cache=True)
+        o = occupancy.reshape(num_rays, num_samples)
+        c = rgb.reshape(num_rays, num_samples, 3)
+        color, depth, mask, variance, _ = rendering.composite(o, c, t)
+        for name, value in zip(("rgb", "depth", "mask", "variance"), (color, depth, mask, variance)):
+            rendered[name][k] = value
+        weight = np.asarray(rays["ray_weight"][k], dtype=np.float64)
+        ray_loss, (d_color, d_depth, d_mask) = losses.ray_losses(
+            color, depth, mask, variance, rays["target_rgb"][k], rays["target_depth"][k], rays["target_mask"][k],
+            config)
+        terms[k] = losses.object_terms(ray_loss, weight, config)
+        if not with_gradients or weight.sum() <= 0.0:
+            continue
+        scale = weight / weight.sum()
+        d_o, d_c = rendering.composite_backward(o, c, t, d_color * scale[:, None], d_depth * scale, d_mask * scale)
+        d_o = np.where(inside, d_o.ravel(), 0.0)
+        d_c = np.where(inside[:, None], d_c.reshape(-1, 3), 0.0)
+        occupancy_mlp, _ = mlp.forward(params["mlp_geometry"][k], spec.geometry_widths, geometry_inputs[0])
+        rgb_mlp, _ = mlp.forward(params["mlp_color"][k], spec.color_widths, color_inputs[0])
+        grads["mlp_geometry"][k], d_emb_shape, _ = mlp.backward(
+            params["mlp_geometry"][k], spec.geometry_widths, geometry_inputs, occupancy_mlp, d_o[:, None])
+        grads["mlp_color"][k], d_emb_color, _ = mlp.backward(
+            params["mlp_color"][k], spec.color_widths, color_inputs, rgb_mlp, d_c)
+        grads["grid_shape"][k] = encoding.embedding_backward(spec, x_cube, d_emb_shape * inside[:, None])
+        grads["grid_color"][k] = encoding.embedding_backward(spec, x_cube, d_emb_color * inside[:, None])
+    return terms, rendered, grads
+
+
+def render(spec: ModelSpec, params: dict, ray_origin: np.ndarray, ray_dir: np.ndarray, num_samples: int):
+    """(rgb [K,R,3], depth [K,R], mask [K,R]) with n uniform samples between the rays' cube entry and exit."""
+    num_objects, num_rays, _ = ray_origin.shape
+    rgb_out = np.zeros((num_objects, num_rays, 3))
+    depth_out = np.zeros((num_objects, num_rays))
+    mask_out = np.zeros((num_objects, num_rays))
+    for k in range(num_objects):
+        transform = np.asarray(params["world_to_cube"][k], dtype=np.float64)
+        origin_cube = to_cube(transform, ray_origin[k])
+        dir_cube = ray_dir[k] @ transform[:, :3].T
+        t_near, t_far, hit = rendering.unit_cube_interval(origin_cube, dir_cube)
+        t = rendering.uniform_samples(t_near, np.where(hit, t_far, t_near), num_samples)
+        x_cube = origin_cube[:, None, :] + t[:, :, None] * dir_cube[:, None, :]
+        occupancy, rgb = field(spec, params, k, x_cube.reshape(-1, 3))
+        occupancy = np.where(np.repeat(hit, num_samples), occupancy, 0.0)
+        color, depth, mask, _, _ = rendering.composite(occupancy.reshape(num_rays, num_samples),
+                                                       rgb.reshape(num_rays, num_samples, 3), t)
+        rgb_out[k], depth_out[k], mask_out[k] = color, depth, mask
+    return rgb_out, depth_out, mask_out
+
+
+def query(spec: ModelSpec, params: dict, points: np.ndarray, object_index: np.ndarray, points_are_world: bool):
+    """(occupancy [P], rgb [P, 3]) of object object_index[p] at points[p] (cube or world coordinates)."""
+    occupancy = np.zeros(points.shape[0])
+    rgb = np.zeros((points.shape[0], 3))
+    for k in np.unique(object_index):
+        selected = object_index == k
+        x = points[selected].astype(np.float64)
+        if points_are_world:
+            x = to_cube(np.asarray(params["world_to_cube"][k], dtype=np.float64), x)
+        occupancy[selected], rgb[selected] = field(spec, params, int(k), x)
+    return occupancy, rgb

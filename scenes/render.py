@@ -1,0 +1,122 @@
+"""Offscreen MuJoCo rendering: RGB, planar metric depth and geom ids for one OpenCV camera pose.
+
+Two draws per frame with one renderer and reused buffers: a lit RGB draw, and a segmentation draw
+(flat id colours) whose depth buffer gives the depth (the RGB draw's depth is wrong with reflective
+materials, DESIGN §4). The camera pose is written straight into MjData's camera, so nothing is
+recompiled per frame.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+CV_TO_MJ = np.diag([1.0, -1.0, -1.0])
+"""R_mj = R_cv @ CV_TO_MJ: MuJoCo cameras look along -z with y up, OpenCV along +z with y down."""
+
+
+def intrinsics(width: int, height: int, fovy_deg: float) -> dict[str, float]:
+    """Pinhole intrinsics of a MuJoCo camera in the integer-pixel-centre convention."""
+    focal = (height / 2) / math.tan(math.radians(fovy_deg) / 2)
+    return {"fx": focal, "fy": focal, "cx": width / 2 - 0.5, "cy": height / 2 - 0.5}
+
+
+def mujoco_camera_from_opencv(T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position, 3x3 MuJoCo camera rotation) of an OpenCV camera-to-world pose."""
+    return T_wc[:3, 3].copy(), T_wc[:3, :3] @ CV_TO_MJ
+
+
+def opencv_from_mujoco_camera(position: np.ndarray, R_mj: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R_mj).reshape(3, 3) @ CV_TO_MJ
+    T[:3, 3] = position
+    return T
+
+
+class SceneRenderer:
+    """Renders one compiled scene at a fixed size; call `render(T_wc)` per frame, `close()` at the end."""
+
+    def __init__(self, model, width: int, height: int, camera_name: str = "render"):
+        import mujoco
+        from mujoco.rendering.classic import gl_context
+
+        self.model = model
+        self.width, self.height = width, height
+        self.data = mujoco.MjData(model)
+        mujoco.mj_forward(model, self.data)
+        self.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera_name)
+        if self.camera_id < 0:
+            raise ValueError(f"model has no camera {camera_name!r}")
+        self._gl = gl_context.GLContext(width, height)
+        self._gl.make_current()
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
+        self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
+        self._option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = self.camera_id
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._rgb = np.empty((height, width, 3), np.uint8)
+        self._ids = np.empty((height, width, 3), np.uint8)
+        self._depth_raw = np.empty((height, width), np.float32)
+        near = np.float32(model.vis.map.znear * model.stat.extent)
+        far = np.float32(model.vis.map.zfar * model.stat.extent)
+        # reversed-z depth buffer -> metric planar depth (same algebra as mujoco.Renderer)
+        self._c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
+        self._d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
+        self.far = float(far)
+
+    def render(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """RGB uint8 [H,W,3], planar depth float32 metres [H,W] (0 = nothing hit), geom id int32 [H,W] (-1 = none)."""
+        import mujoco
+
+        position, R_mj = mujoco_camera_from_opencv(T_wc)
+        self.data.cam_xpos[self.camera_id] = position
+        self.data.cam_xmat[self.camera_id] = R_mj.reshape(9)
+        self._gl.make_current()
+        mujoco.mjv_updateScene(self.model, self.data, self._option, None, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        mujoco.mjr_render(self._rect, self._scene, self._context)
+        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._context)
+        flags = self._scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
+        flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        try:
+            mujoco.mjr_render(self._rect, self._scene, self._context)
+            mujoco.mjr_readPixels(self._ids, self._depth_raw, self._rect, self._context)
+        finally:
+            flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 0
+            flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 0
+
+        segid = (self._ids[..., 0].astype(np.int32) | (self._ids[..., 1].astype(np.int32) << 8)
+                 | (self._ids[..., 2].astype(np.int32) << 16))
+        lookup = np.full(self._scene.ngeom + 1, -1, np.int32)
+        geom_type = mujoco.mjtObj.mjOBJ_GEOM
+        for index in range(self._scene.ngeom):
+            geom = self._scene.geoms[index]
+            if geom.segid >= 0 and geom.objtype == geom_type:
+                lookup[geom.segid + 1] = geom.objid
+        if segid.max() > self._scene.ngeom:
+            raise RuntimeError("segmentation colours out of range (multisampling or colour management is on?)")
+        geom_ids = lookup[segid]
+        raw = self._depth_raw.astype(np.float64)
+        with np.errstate(divide="ignore"):
+            depth = self._d / (raw + self._c)
+        depth = np.where((raw > 0) & (geom_ids >= 0) & (depth < self.far), depth, 0.0).astype(np.float32)
+        # OpenGL reads bottom row first
+        return self._rgb[::-1].copy(), depth[::-1].copy(), geom_ids[::-1].copy()
+
+    def close(self) -> None:
+        if self._context is not None:
+            self._gl.make_current()
+            self._context.free()
+            self._context = None
+            self._gl.free()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
