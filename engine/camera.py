@@ -114,10 +114,6 @@ def _camera_rays(intrinsics: Intrinsics, u: np.ndarray, v: np.ndarray) -> np.nda
                      np.ones_like(u)], axis=-1)
 
 
-def _check_pose(T_wc: np.ndarray) -> np.ndarray:
-    return check_rigid(T_wc, "T_wc")
-
-
 def backproject(depth: np.ndarray, intrinsics: Intrinsics, T_wc: np.ndarray | None = None,
                 mask: np.ndarray | None = None) -> np.ndarray:
     """3D points [N, 3] (float64) of the valid pixels of a planar depth image [H, W] in metres.
@@ -139,7 +135,7 @@ def backproject(depth: np.ndarray, intrinsics: Intrinsics, T_wc: np.ndarray | No
     points = _camera_rays(intrinsics, u, v) * depth[v, u].astype(np.float64)[:, None]
     if T_wc is None:
         return points
-    T_wc = _check_pose(T_wc)
+    T_wc = check_rigid(T_wc, "T_wc")
     return points @ T_wc[:3, :3].T + T_wc[:3, 3]
 
 
@@ -152,7 +148,7 @@ def project(points_world: np.ndarray, intrinsics: Intrinsics, T_wc: np.ndarray) 
     points_world = np.asarray(points_world, dtype=np.float64)
     if points_world.ndim != 2 or points_world.shape[1] != 3:
         raise ValueError(f"points must be [N, 3], got shape {points_world.shape}")
-    T_wc = _check_pose(T_wc)
+    T_wc = check_rigid(T_wc, "T_wc")
     R_wc, t_wc = T_wc[:3, :3], T_wc[:3, 3]
     points_camera = (points_world - t_wc) @ R_wc  # R_wc^T (p - t), row-wise
     z = points_camera[:, 2]
@@ -169,7 +165,7 @@ def pixel_rays(intrinsics: Intrinsics, T_wc: np.ndarray, u: np.ndarray, v: np.nd
     Directions are R_wc @ ((u - cx)/fx, (v - cy)/fy, 1), deliberately not unit length: the ray
     parameter t then equals planar depth z, so origin + depth * direction is the surface point.
     """
-    T_wc = _check_pose(T_wc)
+    T_wc = check_rigid(T_wc, "T_wc")
     directions = _camera_rays(intrinsics, u, v) @ T_wc[:3, :3].T
     origins = np.broadcast_to(T_wc[:3, 3], directions.shape).copy()
     return origins, directions

@@ -104,32 +104,61 @@ def object_box(mesh_bounds: np.ndarray, T_world_object: np.ndarray) -> Box:
 
 @dataclasses.dataclass(frozen=True)
 class Support:
-    """A horizontal rectangle objects stand on: the floor or an object's top face."""
+    """What objects stand on: the floor or an object's top; a rectangle in the support's frame."""
 
+    name: str
+    """'floor' or the supporting object's name (excluded from overlap tests: it is touched on purpose)."""
     T_world_support: np.ndarray
-    """Support frame: z up, origin at the top face's height; rectangle given in its xy."""
+    """Support frame: z up, origin at the supporting object's base (the world for the floor)."""
     lo: np.ndarray
     hi: np.ndarray
+    mesh: object = None
+    """Supporting object's mesh in the support frame (None for the floor: height 0)."""
 
     def contains(self, corners_local: np.ndarray) -> bool:
         return bool(np.all(corners_local >= self.lo + SUPPORT_MARGIN) and np.all(corners_local <= self.hi - SUPPORT_MARGIN))
 
+    def height_under(self, points_xy: np.ndarray) -> float:
+        """Highest support surface below any of `points_xy` (support frame), metres."""
+        if self.mesh is None:
+            return 0.0
+        return surface_height(self.mesh, points_xy)
+
+
+def surface_height(mesh, points_xy: np.ndarray) -> float:
+    """Max z over the triangles of `mesh` that lie vertically above/below any of `points_xy` [N, 2]."""
+    triangles = np.asarray(mesh.triangles)  # [F, 3, 3]
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    v0, v1 = (b - a)[:, :2], (c - a)[:, :2]
+    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    usable = np.abs(det) > 1e-12  # vertical triangles cover no area seen from above
+    a, v0, v1, det = a[usable], v0[usable], v1[usable], det[usable]
+    dz1, dz2 = (b - triangles[:, 0])[usable, 2], (c - triangles[:, 0])[usable, 2]
+    p = points_xy[:, None, :] - a[None, :, :2]
+    beta = (p[..., 0] * v1[:, 1] - p[..., 1] * v1[:, 0]) / det
+    gamma = (v0[:, 0] * p[..., 1] - v0[:, 1] * p[..., 0]) / det
+    inside = (beta >= -1e-9) & (gamma >= -1e-9) & (beta + gamma <= 1 + 1e-9)
+    z = a[None, :, 2] + beta * dz1 + gamma * dz2
+    if not inside.any():  # footprint over a hole: stand on the top of the bounding box
+        return float(mesh.bounds[1, 2])
+    return float(np.max(np.where(inside, z, -np.inf)))
+
 
 def floor_support(spec: SceneSpec) -> Support:
     half = np.array(spec.room.size) / 2 - WALL_MARGIN
-    return Support(np.eye(4), -half, half)
+    return Support("floor", np.eye(4), -half, half)
 
 
 def object_support(obj: SceneObject) -> Support:
-    lo, hi = obj.asset.mesh.bounds
+    mesh = obj.asset.mesh
+    lo, hi = mesh.bounds
     T = pose(obj.T_world_object[:3, 3], yaw_of(obj.T_world_object))
-    if abs(obj.T_world_object[2, 2] - 1.0) < 1e-9:
-        top = hi[2]
-    else:  # settled with a tilt: stand on the highest point
-        world = obj.asset.mesh.vertices @ obj.T_world_object[:3, :3].T + obj.T_world_object[:3, 3]
-        top = world[:, 2].max() - obj.T_world_object[2, 3]
-    T = T @ pose(np.array([0.0, 0.0, top]), 0.0)
-    return Support(T, lo[:2].copy(), hi[:2].copy())
+    if abs(obj.T_world_object[2, 2] - 1.0) > 1e-9:  # settled with a tilt: use the mesh as it now stands
+        R_rel = T[:3, :3].T @ obj.T_world_object[:3, :3]
+        mesh = mesh.copy()
+        mesh.vertices = mesh.vertices @ R_rel.T
+        lo, hi = mesh.bounds
+    return Support(obj.name, T, lo[:2].copy(), hi[:2].copy(), mesh)
 
 
 def build_objects(spec: SceneSpec, seed: int) -> list[SceneObject]:
@@ -167,7 +196,10 @@ def place(obj: SceneObject, spec: SceneSpec, others: list[SceneObject], rng: np.
     `avoid` (the old position).
     """
     bounds = obj.asset.mesh.bounds
-    other_boxes = [(o.name, object_box(o.asset.mesh.bounds, o.T_world_object)) for o in others]
+    support = None if obj.spec.position is not None and len(obj.spec.position) == 3 and avoid is None \
+        else _support_of(obj, spec, others)
+    other_boxes = [(o.name, object_box(o.asset.mesh.bounds, o.T_world_object)) for o in others
+                   if support is None or o.name != support.name]
 
     def conflict(T: np.ndarray) -> str | None:
         box = object_box(bounds, T)
@@ -183,7 +215,6 @@ def place(obj: SceneObject, spec: SceneSpec, others: list[SceneObject], rng: np.
             raise PlacementError(f"{spec.source}: object {obj.name!r} at its explicit pose overlaps {hit!r}")
         return T
 
-    support = _support_of(obj, spec, others)
     footprint = np.array([[x, y] for x, y in ((bounds[0, 0], bounds[0, 1]), (bounds[1, 0], bounds[0, 1]),
                                               (bounds[1, 0], bounds[1, 1]), (bounds[0, 0], bounds[1, 1]))])
     fixed_xy = obj.spec.position is not None and avoid is None
@@ -202,7 +233,10 @@ def place(obj: SceneObject, spec: SceneSpec, others: list[SceneObject], rng: np.
         if not support.contains(corners):
             last_problem = f"its footprint does not fit on {obj.spec.on!r}"
             continue
-        T = support.T_world_support @ pose(np.array([xy[0], xy[1], 0.0]), yaw)
+        samples = np.stack(np.meshgrid(np.linspace(0, 1, 7), np.linspace(0, 1, 7)), -1).reshape(-1, 2)
+        local_points = (bounds[0, :2] + samples * (bounds[1, :2] - bounds[0, :2])) @ rotation_z(yaw)[:2, :2].T + xy
+        height = support.height_under(np.concatenate([local_points, corners]))
+        T = support.T_world_support @ pose(np.array([xy[0], xy[1], height]), yaw)
         if avoid is not None and np.linalg.norm(T[:2, 3] - avoid[:2]) < min_shift:
             last_problem = "no spot far enough from its old position"
             continue

@@ -104,8 +104,8 @@ def build_model(spec: SceneSpec, objects: list[SceneObject], room_textures: dict
     sx, sy = spec.room.size
     h = spec.room.wall_height
     s.worldbody.add_light(name="ceiling", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                          pos=[0.3 * sx, -0.2 * sy, h], dir=[-0.3, 0.25, -1.0], diffuse=[0.55, 0.55, 0.52],
-                          specular=[0.1, 0.1, 0.1], ambient=[0.32, 0.32, 0.34], castshadow=config.shadows)
+                          pos=[0.3 * sx, -0.2 * sy, h], dir=[-0.3, 0.25, -1.0], diffuse=[0.5, 0.5, 0.47],
+                          specular=[0.1, 0.1, 0.1], ambient=[0.42, 0.42, 0.44], castshadow=config.shadows)
     s.worldbody.add_light(name="fill", type=mujoco.mjtLightType.mjLIGHT_POINT, pos=[-0.3 * sx, 0.3 * sy, 0.9 * h],
                           dir=[0, 0, -1], diffuse=[0.3, 0.29, 0.27], specular=[0.0, 0.0, 0.0],
                           attenuation=[1.0, 0.0, 0.0], castshadow=False)

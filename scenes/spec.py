@@ -16,7 +16,8 @@ A spec describes a rectangular room and the objects in it:
 
 Fields of an object (metres, degrees):
 - `category` (a category of `scenes.assets.CATEGORIES`) or `mesh` (a user mesh, .obj/.ply/.stl/.glb, path
-  relative to the spec file) with optional `texture` (image), `scale` and `category` (any label).
+  relative to the spec file) with optional `texture` (image), `scale` and `category` (a key of
+  `scenes.assets.CATEGORY_CLASS_IDS`, default 'user').
 - `name`: unique; default `<category>_<k>` with k counting from 1 per category; `count` > 1 makes
   `count` objects named `<name>_<k>` (or `<category>_<k>`).
 - `on`: `"floor"` (default) or the name of an earlier object to stand on (its top face).
@@ -165,8 +166,9 @@ def parse_spec(data: Any, *, origin: str, base_dir: Path, default_name: str) -> 
             if "texture" in entry:
                 texture = _existing_file(entry["texture"], base_dir, fail, f"{field}.texture", (".png", ".jpg", ".jpeg"))
             category = entry.get("category", "user")
-            if not isinstance(category, str) or not category or category in ("floor", "wall", "background"):
-                raise fail(f"{field}.category", "must be a non-empty string other than floor/wall/background")
+            if category not in assets.CATEGORY_CLASS_IDS or category in assets.BACKGROUND_CATEGORIES:
+                objects_known = sorted(set(assets.CATEGORY_CLASS_IDS) - set(assets.BACKGROUND_CATEGORIES))
+                raise fail(f"{field}.category", f"unknown object category {category!r} (known: {', '.join(objects_known)})")
         else:
             if "texture" in entry:
                 raise fail(f"{field}.texture", "only allowed together with 'mesh'")

@@ -18,3 +18,6 @@ class DatasetError(ValueError):
         self.reason = reason
         where = f"{self.path}" if self.frame is None else f"{self.path} (frame {self.frame})"
         super().__init__(f"{where}: {reason}")
+
+    def __reduce__(self):  # keep it picklable across worker processes despite the 3-argument init
+        return type(self), (self.path, self.frame, self.reason)

@@ -40,7 +40,8 @@ def image_size(path: Path, frame: int | None) -> tuple[int, int]:
 
 def _check_shape(path: Path, frame: int | None, array: np.ndarray, shape: tuple[int, int] | None, what: str) -> None:
     if shape is not None and array.shape[:2] != tuple(shape):
-        raise DatasetError(path, frame, f"{what} image is {_size_text(array.shape)} (WxH), expected {_size_text(shape)}")
+        raise DatasetError(path, frame,
+                           f"{what} image is {_size_text(array.shape)} (WxH), expected {_size_text(shape)}")
 
 
 def rgb_to_float(path: Path, frame: int | None, pixels: np.ndarray, shape: tuple[int, int] | None = None) -> np.ndarray:

@@ -58,7 +58,8 @@ def read_matrix(path: Path, frame: int | None, shapes: tuple[tuple[int, int], ..
     Non-finite values (ScanNet writes -inf for frames where tracking was lost) are returned as is.
     """
     text = _read_text(path, frame)
-    rows = [_parse_numbers(path, frame, line, f"line {n + 1}") for n, line in enumerate(text.splitlines()) if line.strip()]
+    rows = [_parse_numbers(path, frame, line, f"line {n + 1}")
+            for n, line in enumerate(text.splitlines()) if line.strip()]
     row_lengths = {len(row) for row in rows}
     shape = (len(rows), row_lengths.pop() if len(row_lengths) == 1 else -1)
     if shape not in shapes:

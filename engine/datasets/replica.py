@@ -15,9 +15,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-
-from engine.camera import Intrinsics
 from engine.datasets.errors import DatasetError
 from engine.datasets.images import read_depth, read_label, read_rgb
 from engine.datasets.intrinsics_spec import IntrinsicsSpec, find_intrinsics, parse_intrinsics
@@ -62,7 +59,8 @@ class ReplicaSequence(Sequence):
             self.layout = "replica"
             camera, file_depth_scale = parse_intrinsics(intrinsics, path) if intrinsics is not None \
                 else find_intrinsics(path)
-            depth_scale = depth_scale or file_depth_scale or VMAP_DEPTH_SCALE
+            depth_scale = next(scale for scale in (depth_scale, file_depth_scale, VMAP_DEPTH_SCALE)
+                               if scale is not None)
 
         self._files = {
             "rgb": numbered_files(path / RGB[0], *RGB[1:]),

@@ -78,9 +78,10 @@ class ScanNetSequence(Sequence):
         folders = {"color": COLOR, "depth": DEPTH, "pose": POSE, "instance": INSTANCE}
         if (path / SEMANTIC[0]).is_dir():
             folders["semantic"] = SEMANTIC
-        self._files = {key: numbered_files(path / name, prefix, suffix) for key, (name, prefix, suffix) in folders.items()}
-        frames = check_same_frames({f"{folders[key][0]}/": check_strided(files, path / folders[key][0], *folders[key][1:])
-                                    for key, files in self._files.items()}, path)
+        self._files = {key: numbered_files(path / name, prefix, suffix)
+                       for key, (name, prefix, suffix) in folders.items()}
+        frames = check_same_frames({f"{name}/": check_strided(self._files[key], path / name, prefix, suffix)
+                                    for key, (name, prefix, suffix) in folders.items()}, path)
 
         kept, poses = [], []
         for frame in frames:
@@ -107,7 +108,8 @@ class ScanNetSequence(Sequence):
         except ValueError as error:
             raise DatasetError(path / "intrinsic", None, str(error)) from error
         super().__init__(path=path, intrinsics=camera, poses=np.array(poses), frame_ids=kept,
-                         depth_scale=depth_scale or SCANNET_DEPTH_SCALE, class_names=_read_class_names(path),
+                         depth_scale=SCANNET_DEPTH_SCALE if depth_scale is None else depth_scale,
+                         class_names=_read_class_names(path),
                          background_classes=set(SCANNET_BACKGROUND_CLASSES if background_classes is None
                                                 else background_classes))
 

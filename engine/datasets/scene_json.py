@@ -111,8 +111,8 @@ def read_scene_json(path: Path) -> SceneMetadata:
     width = f.integer(f.get(data, "width"), "width", minimum=1)
     height = f.integer(f.get(data, "height"), "height", minimum=1)
     camera = f.get(data, "intrinsics")
-    focal_and_centre = {key: f.number(f.get(camera, key, "intrinsics."), f"intrinsics.{key}", positive=key in ("fx", "fy"))
-                        for key in ("fx", "fy", "cx", "cy")}
+    focal_and_centre = {key: f.number(f.get(camera, key, "intrinsics."), f"intrinsics.{key}",
+                                      positive=key in ("fx", "fy")) for key in ("fx", "fy", "cx", "cy")}
     intrinsics = Intrinsics(width=width, height=height, **focal_and_centre)
 
     class_names: dict[int, str] = {}

@@ -59,6 +59,9 @@ class Sequence(abc.ABC):
                  fps: float | None = None):
         self.path = Path(path).resolve()
         """The sequence folder."""
+        if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float)) \
+                or not np.isfinite(depth_scale) or depth_scale <= 0:
+            raise DatasetError(self.path, None, f"depth_scale must be a positive number, got {depth_scale!r}")
         self.intrinsics = intrinsics
         """Intrinsics of every frame's images."""
         self.depth_scale = float(depth_scale)
@@ -135,7 +138,8 @@ class Sequence(abc.ABC):
 
     # --- for layouts ------------------------------------------------------------------------
     @abc.abstractmethod
-    def _read_images(self, position: int, frame_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    def _read_images(self, position: int,
+                     frame_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """(rgb, depth, instance, semantic or None) of one frame, already in engine units."""
 
     def _label_files(self, frame_id: int) -> tuple[Path, Path]:

@@ -1,13 +1,14 @@
 """Evaluate a run folder written by `tools/reconstruct.py` against the scene's ground truth.
 
 Run folder: `config.json` (with `dataset.path`, `method`, `seed`), `meshes/obj_<id>.ply` (world
-frame), `scene.ply` (the background). Ground truth: the sequence's `scene.json` (objects with
-their world-frame GT meshes, `scene_mesh` = the background) read through `engine.datasets`.
+frame), `scene.ply` (the background only). Ground truth: the sequence's `scene.json` (objects
+with their world-frame GT meshes; `scene_mesh` = the whole scene, objects + floor + walls, as
+`scenes.generator` writes it) read through `engine.datasets`.
 
 Object level: every GT object listed in scene.json is evaluated; one without a reconstructed
 mesh counts as fully incomplete (see `engine.evaluation.metrics`). A reconstructed
 `obj_<id>.ply` whose id is not a GT object is refused. Scene level: background plus every object,
-on both sides (GT scene mesh + GT objects against run scene.ply + run objects).
+the GT scene mesh against run scene.ply plus every run object mesh.
 """
 from __future__ import annotations
 
@@ -138,7 +139,7 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
         for k, info in sorted(gt_objects.items())}
     reconstructions = {k: load_mesh(path, f"reconstructed object {k}") for k, path in rec_paths.items()}
 
-    oracle = SeenOracle(sequence, frame_stride=config.frame_stride)
+    oracle = SeenOracle(sequence, frame_stride=config.frame_stride, backend=config.backend)
     say(f"culling unseen GT object points over {len(sequence)} frames (stride {config.frame_stride})")
     masks = oracle.seen_many([prepared[k].visibility_queries() for k in prepared], config.tau_object_m)
     frames_used = oracle.frames_used
@@ -165,7 +166,7 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
             say("no scene_mesh in scene.json: scene-level metrics skipped")
         else:
             say("scene metrics")
-            scene = _scene_metrics(run_dir, scene_path, prepared, reconstructions, sequence, config)
+            scene = _scene_metrics(run_dir, scene_path, reconstructions, sequence, config)
 
     return {
         "protocols": dict(PROTOCOLS),
@@ -192,17 +193,15 @@ def _seen_area_pct(gt: PreparedGT, visibility) -> float:
     return float(100.0 * np.mean(visibility.points)) if len(visibility.points) else 0.0
 
 
-def _scene_metrics(run_dir: Path, scene_path: Path, prepared: dict[int, PreparedGT],
-                   reconstructions: dict[int, trimesh.Trimesh], sequence, config: EvaluationConfig) -> dict:
-    gt_background = load_mesh(scene_path, "GT scene mesh")
-    gt_scene = _concatenate([gt_background] + [gt.mesh for gt in prepared.values()])
+def _scene_metrics(run_dir: Path, scene_path: Path, reconstructions: dict[int, trimesh.Trimesh], sequence, config: EvaluationConfig) -> dict:
+    gt_scene = load_mesh(scene_path, "GT scene mesh")
     rec_background_path = run_dir / "scene.ply"
     rec_background = load_mesh(rec_background_path, "reconstructed scene") if rec_background_path.is_file() else None
     rec_scene = _concatenate([rec_background] + list(reconstructions.values()))
     gt = PreparedGT.from_mesh(gt_scene, density_per_m2=config.scene_density_per_m2,
                               max_edge_m=config.scene_face_max_edge_m, seed=config.seed,
                               max_points=config.max_points, what="GT scene")
-    oracle = SeenOracle(sequence, frame_stride=config.frame_stride)
+    oracle = SeenOracle(sequence, frame_stride=config.frame_stride, backend=config.backend)
     visibility = gt.split_visibility(oracle.seen(gt.visibility_queries(), config.tau_scene_m))
     metrics = all_metrics(rec_scene, gt, visibility=visibility, thresholds_m=config.thresholds_m,
                           density_per_m2=config.scene_density_per_m2, seed=config.seed,

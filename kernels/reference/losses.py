@@ -34,10 +34,20 @@ TERM_NAMES = ("depth", "color", "mask", "total")
 (unscaled) and total = depth + lambda_col color + lambda_mask mask."""
 
 
-def ray_losses(color, depth, mask, variance, target_rgb, target_depth, target_mask, config: LossConfig):
+def depth_normaliser(variance, config: LossConfig):
+    """sqrt(V + eps_v): the depth term's divisor, a constant for differentiation (stop-gradient)."""
+    return np.sqrt(variance + config.depth_variance_epsilon)
+
+
+def ray_losses(color, depth, mask, variance, target_rgb, target_depth, target_mask, config: LossConfig,
+               sigma=None):
     """Per-ray (L_depth, L_col, L_mask) and their gradients (dC [R,3], dD [R], dM [R]) of
-    L_depth + lambda_col L_col + lambda_mask L_mask."""
-    sigma = np.sqrt(variance + config.depth_variance_epsilon)
+    L_depth + lambda_col L_col + lambda_mask L_mask.
+
+    sigma: the depth normaliser to use instead of depth_normaliser(variance) — finite differences
+    freeze it at the unperturbed point to match the stop-gradient."""
+    if sigma is None:
+        sigma = depth_normaliser(variance, config)
     valid_depth = (target_depth > 0.0).astype(np.float64)
     depth_residual = target_depth - depth
     loss_depth = valid_depth * target_mask * np.abs(depth_residual) / sigma

@@ -17,7 +17,7 @@ def unpack(flat: np.ndarray, widths: tuple[int, ...]) -> list[tuple[np.ndarray, 
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-x))
+    return np.exp(-np.logaddexp(0.0, -x))  # 1 / (1 + e^-x) without overflow warnings
 
 
 def forward(flat: np.ndarray, widths: tuple[int, ...], x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:

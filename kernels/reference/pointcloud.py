@@ -295,7 +295,7 @@ class ReferenceObjectClouds:
             raise KeyError(f"instance id {instance_id} has no cloud (it never had >= "
                            f"{self.config.min_mask_pixels} mask pixels in a frame)") from None
 
-    def voxel_size(self, instance_id: int) -> float:
+    def voxel_size_of(self, instance_id: int) -> float:
         return self._objects[self._slot(instance_id)].voxel_size
 
     def cloud(self, instance_id: int) -> VoxelCloud:

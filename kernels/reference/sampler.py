@@ -43,7 +43,7 @@ def box_interval(origin_cube: np.ndarray, dir_cube: np.ndarray, near_limit: floa
 
 
 def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
-                object_keyframes, object_keyframe_boxes, object_instance, world_to_cube,
+                object_keyframes, object_keyframe_boxes, object_instance, object_slot, world_to_cube,
                 rays_per_object: int, samples_per_ray: int, sigma: float, seed: int, step: int,
                 near_limit: float = 0.01):
     """Float64 twin of `kernels.taichi.sampler`.
@@ -51,7 +51,7 @@ def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
     frame_*: the shared keyframe store ([F,H,W,3] uint8, [F,H,W] metres, [F,H,W] ids, [F,4,4] T_wc);
     intrinsics (fx, fy, cx, cy); object_keyframes [K,J] frame slots (-1 = unused, used ones first);
     object_keyframe_boxes [K,J,4] pixel boxes (u0, v0, u1, v1), end exclusive;
-    object_instance [K] instance id of each object; world_to_cube [K,3,4].
+    object_instance [K] instance id of each object; object_slot [K] its row of world_to_cube [C,3,4].
     Returns a dict of [K,R,...] arrays: ray_origin, ray_dir, sample_t, target_rgb, target_depth,
     target_mask, ray_weight.
     """
@@ -77,8 +77,8 @@ def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
     cam_dir = np.stack([(pu - cx) / fx, (pv - cy) / fy, np.ones_like(pu, dtype=np.float64)], axis=-1)
     direction = np.einsum("krij,krj->kri", pose[..., :3, :3], cam_dir)
     origin = pose[..., :3, 3]
-    A = world_to_cube[:, None, :, :3].astype(np.float64)
-    b = world_to_cube[:, None, :, 3].astype(np.float64)
+    A = world_to_cube[object_slot][:, None, :, :3].astype(np.float64)
+    b = world_to_cube[object_slot][:, None, :, 3].astype(np.float64)
     origin_cube = np.einsum("krij,krj->kri", np.broadcast_to(A, (K, R, 3, 3)), origin) + b
     dir_cube = np.einsum("krij,krj->kri", np.broadcast_to(A, (K, R, 3, 3)), direction)
     entry, exit_ = box_interval(origin_cube, dir_cube, near_limit)

@@ -36,29 +36,36 @@ def field(spec: ModelSpec, params: dict, k: int, x_cube: np.ndarray, with_cache:
     return occupancy, rgb
 
 
-def training_step(spec: ModelSpec, params: dict, rays: dict, config: losses.LossConfig,
-                  with_gradients: bool = True):
-    """(terms [K, 4], rendered dict of C/D/M/V per ray, gradients dict of [K, n] per parameter group)."""
+def training_step(spec: ModelSpec, params: dict, slots: np.ndarray, rays: dict, config: losses.LossConfig,
+                  with_gradients: bool = True, frozen_sigma: np.ndarray | None = None):
+    """(terms [B, 4], rendered dict of C/D/M/V [B, R], gradients dict shaped like params [C, n]).
+
+    Batch entry b trains params row slots[b]; gradients of entries sharing a row add up.
+    frozen_sigma [B, R]: depth normalisers to use instead of sqrt(V + eps) (finite differences of
+    the stop-gradient loss); rendered["sigma"] gives the ones of this call."""
     num_objects, num_rays, num_samples = rays["sample_t"].shape
     terms = np.zeros((num_objects, 4))
     rendered = {"rgb": np.zeros((num_objects, num_rays, 3)), "depth": np.zeros((num_objects, num_rays)),
-                "mask": np.zeros((num_objects, num_rays)), "variance": np.zeros((num_objects, num_rays))}
+                "mask": np.zeros((num_objects, num_rays)), "variance": np.zeros((num_objects, num_rays)),
+                "sigma": np.zeros((num_objects, num_rays))}
     grads = {name: np.zeros_like(np.asarray(params[name], dtype=np.float64)) for name in PARAM_NAMES}
-    for k in range(num_objects):
-        t = np.asarray(rays["sample_t"][k], dtype=np.float64)
-        points = rays["ray_origin"][k][:, None, :] + t[:, :, None] * rays["ray_dir"][k][:, None, :]
+    for b in range(num_objects):
+        k = int(slots[b])
+        t = np.asarray(rays["sample_t"][b], dtype=np.float64)
+        points = rays["ray_origin"][b][:, None, :] + t[:, :, None] * rays["ray_dir"][b][:, None, :]
         x_cube = to_cube(np.asarray(params["world_to_cube"][k], dtype=np.float64), points.reshape(-1, 3))
         occupancy, rgb, (inside, geometry_inputs, color_inputs) = field(spec, params, k, x_cube, with_cache=True)
         o = occupancy.reshape(num_rays, num_samples)
         c = rgb.reshape(num_rays, num_samples, 3)
         color, depth, mask, variance, _ = rendering.composite(o, c, t)
         for name, value in zip(("rgb", "depth", "mask", "variance"), (color, depth, mask, variance)):
-            rendered[name][k] = value
-        weight = np.asarray(rays["ray_weight"][k], dtype=np.float64)
+            rendered[name][b] = value
+        weight = np.asarray(rays["ray_weight"][b], dtype=np.float64)
         ray_loss, (d_color, d_depth, d_mask) = losses.ray_losses(
-            color, depth, mask, variance, rays["target_rgb"][k], rays["target_depth"][k], rays["target_mask"][k],
-            config)
-        terms[k] = losses.object_terms(ray_loss, weight, config)
+            color, depth, mask, variance, rays["target_rgb"][b], rays["target_depth"][b], rays["target_mask"][b],
+            config, sigma=None if frozen_sigma is None else frozen_sigma[b])
+        rendered["sigma"][b] = losses.depth_normaliser(variance, config) if frozen_sigma is None else frozen_sigma[b]
+        terms[b] = losses.object_terms(ray_loss, weight, config)
         if not with_gradients or weight.sum() <= 0.0:
             continue
         scale = weight / weight.sum()
@@ -67,25 +74,30 @@ def training_step(spec: ModelSpec, params: dict, rays: dict, config: losses.Loss
         d_c = np.where(inside[:, None], d_c.reshape(-1, 3), 0.0)
         occupancy_mlp, _ = mlp.forward(params["mlp_geometry"][k], spec.geometry_widths, geometry_inputs[0])
         rgb_mlp, _ = mlp.forward(params["mlp_color"][k], spec.color_widths, color_inputs[0])
-        grads["mlp_geometry"][k], d_emb_shape, _ = mlp.backward(
+        d_geometry, d_emb_shape, _ = mlp.backward(
             params["mlp_geometry"][k], spec.geometry_widths, geometry_inputs, occupancy_mlp, d_o[:, None])
-        grads["mlp_color"][k], d_emb_color, _ = mlp.backward(
+        d_color_mlp, d_emb_color, _ = mlp.backward(
             params["mlp_color"][k], spec.color_widths, color_inputs, rgb_mlp, d_c)
-        grads["grid_shape"][k] = encoding.embedding_backward(spec, x_cube, d_emb_shape * inside[:, None])
-        grads["grid_color"][k] = encoding.embedding_backward(spec, x_cube, d_emb_color * inside[:, None])
+        grads["mlp_geometry"][k] += d_geometry
+        grads["mlp_color"][k] += d_color_mlp
+        grads["grid_shape"][k] += encoding.embedding_backward(spec, x_cube, d_emb_shape * inside[:, None])
+        grads["grid_color"][k] += encoding.embedding_backward(spec, x_cube, d_emb_color * inside[:, None])
     return terms, rendered, grads
 
 
-def render(spec: ModelSpec, params: dict, ray_origin: np.ndarray, ray_dir: np.ndarray, num_samples: int):
-    """(rgb [K,R,3], depth [K,R], mask [K,R]) with n uniform samples between the rays' cube entry and exit."""
+def render(spec: ModelSpec, params: dict, slots: np.ndarray, ray_origin: np.ndarray, ray_dir: np.ndarray,
+           num_samples: int):
+    """(rgb [B,R,3], depth [B,R], mask [B,R]) of params rows slots[b], n uniform samples (midpoints)
+    between the rays' cube entry (clamped to t >= 0) and exit; rays missing the cube give zeros."""
     num_objects, num_rays, _ = ray_origin.shape
     rgb_out = np.zeros((num_objects, num_rays, 3))
     depth_out = np.zeros((num_objects, num_rays))
     mask_out = np.zeros((num_objects, num_rays))
-    for k in range(num_objects):
+    for b in range(num_objects):
+        k = int(slots[b])
         transform = np.asarray(params["world_to_cube"][k], dtype=np.float64)
-        origin_cube = to_cube(transform, ray_origin[k])
-        dir_cube = ray_dir[k] @ transform[:, :3].T
+        origin_cube = to_cube(transform, ray_origin[b])
+        dir_cube = ray_dir[b] @ transform[:, :3].T
         t_near, t_far, hit = rendering.unit_cube_interval(origin_cube, dir_cube)
         t = rendering.uniform_samples(t_near, np.where(hit, t_far, t_near), num_samples)
         x_cube = origin_cube[:, None, :] + t[:, :, None] * dir_cube[:, None, :]
@@ -93,7 +105,7 @@ def render(spec: ModelSpec, params: dict, ray_origin: np.ndarray, ray_dir: np.nd
         occupancy = np.where(np.repeat(hit, num_samples), occupancy, 0.0)
         color, depth, mask, _, _ = rendering.composite(occupancy.reshape(num_rays, num_samples),
                                                        rgb.reshape(num_rays, num_samples, 3), t)
-        rgb_out[k], depth_out[k], mask_out[k] = color, depth, mask
+        rgb_out[b], depth_out[b], mask_out[b] = color, depth, mask
     return rgb_out, depth_out, mask_out
 
 

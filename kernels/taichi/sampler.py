@@ -38,6 +38,7 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32):
         object_keyframes: ti.types.ndarray(dtype=ti.i32, ndim=2),
         object_keyframe_boxes: ti.types.ndarray(dtype=ti.i32, ndim=3),
         object_instance: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        object_slot: ti.types.ndarray(dtype=ti.i32, ndim=1),
         world_to_cube: ti.types.ndarray(dtype=dtype, ndim=3),
         fx: ti.f64, fy: ti.f64, cx: ti.f64, cy: ti.f64,
         sigma: ti.f64, seed: ti.u32, step: ti.u32, near_limit: ti.f64,
@@ -69,6 +70,7 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32):
             else:
                 j = r % used
                 slot = object_keyframes[k, j]
+                model = object_slot[k]
                 u0 = object_keyframe_boxes[k, j, 0]
                 v0 = object_keyframe_boxes[k, j, 1]
                 u1 = object_keyframe_boxes[k, j, 2]
@@ -89,10 +91,10 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32):
                 entry = ti.cast(-1e30, ti.f64)
                 exit_ = ti.cast(1e30, ti.f64)
                 for a in ti.static(range(3)):
-                    oc = ti.cast(world_to_cube[k, a, 3], ti.f64)
+                    oc = ti.cast(world_to_cube[model, a, 3], ti.f64)
                     dc = ti.cast(0.0, ti.f64)
                     for b in ti.static(range(3)):
-                        m = ti.cast(world_to_cube[k, a, b], ti.f64)
+                        m = ti.cast(world_to_cube[model, a, b], ti.f64)
                         oc += m * origin[b]
                         dc += m * direction[b]
                     if ti.abs(dc) < 1e-12:

@@ -174,7 +174,7 @@ def _vase(rng) -> list[Part]:
     outer = np.concatenate([[(base_r - 0.004, 0.0)], np.stack([r, z], axis=1)])
     wall = rng.uniform(0.004, 0.006)
     profile = _vessel_profile(outer, wall, height * rng.uniform(0.35, 0.6))
-    return [lathe(profile, _glaze_or_stripes(rng), segments=64)]
+    return [lathe(profile, _glaze_or_stripes(rng), segments=56)]
 
 
 def _paint_book(canvas, rng, size):
@@ -300,7 +300,8 @@ def _lamp(rng) -> list[Part]:
     for k in range(3):
         a = 2 * np.pi * k / 3
         end = (shade_top_r - t / 2) * np.array([np.cos(a), np.sin(a)])
-        spokes.append(tube([(0.0, 0.0, spoke_z), (end[0], end[1], spoke_z)], 0.0015, metal_m, segments=8))
+        start = 0.002 * np.array([np.cos(a), np.sin(a)])  # inside the hub, apart from the other spokes
+        spokes.append(tube([(start[0], start[1], spoke_z), (end[0], end[1], spoke_z)], 0.0015, metal_m, segments=8))
     # The spokes meet on the axis above the bulb; a small hub joins them to the pole through the bulb.
     hub = cylinder(0.004, spoke_z - top + 0.004, metal_m, segments=12, z0=top - 0.002)
     return [base, pole, bulb, shade, hub] + spokes
@@ -390,7 +391,9 @@ def _stool(rng) -> list[Part]:
     rail_t = rng.uniform(0.25, 0.4)  # footrest rails join neighbouring legs, ends buried in the legs
     rail_points = feet + rail_t * (tops - feet)
     for k in range(n_legs):
-        parts.append(tube([rail_points[k], rail_points[(k + 1) % n_legs]], 0.6 * leg_r, wood_m, segments=12))
+        a, b = rail_points[k], rail_points[(k + 1) % n_legs]
+        inset = 0.3 * leg_r * (b - a) / np.linalg.norm(b - a)  # ends stay inside the legs but apart
+        parts.append(tube([a + inset, b - inset], 0.6 * leg_r, wood_m, segments=12))
     return parts
 
 
@@ -421,7 +424,7 @@ def _sofa(rng) -> list[Part]:
     for k in range(n_seats):
         cx = -0.5 * inner_w + (k + 0.5) * seat_w
         parts.append(superellipsoid((0.5 * seat_w - 0.005, 0.5 * seat_d - 0.01, 0.5 * cushion_h), (0.3, 0.3),
-                                    cushion_cloth, rows=16, segments=32,
+                                    cushion_cloth, rows=16, segments=32, planar_uv=True,
                                     centre=(cx, -0.5 * back_t, base_top + 0.5 * cushion_h - 0.005)))
     return parts
 
@@ -429,7 +432,7 @@ def _sofa(rng) -> list[Part]:
 def _cushion(rng) -> list[Part]:
     half = (rng.uniform(0.17, 0.25), rng.uniform(0.17, 0.25), rng.uniform(0.05, 0.08))
     part = superellipsoid(half, (rng.uniform(0.3, 0.5), rng.uniform(0.2, 0.4)), _material(rng, tx.fabric),
-                          rows=24, segments=48)
+                          rows=24, segments=48, planar_uv=True)
     return [part]
 
 

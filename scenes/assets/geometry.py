@@ -195,8 +195,12 @@ def tube(path, radii, material: Material, segments: int = 16) -> Part:
 
 
 def superellipsoid(half_size, exponents, material: Material, rows: int = 24, segments: int = 48,
-                   centre=(0.0, 0.0, 0.0)) -> Part:
-    """A rounded box-like solid |x/a|^(2/e2) ... ; exponents (e1 vertical, e2 around) < 1 are boxy."""
+                   centre=(0.0, 0.0, 0.0), planar_uv: bool = False) -> Part:
+    """A rounded box-like solid |x/a|^(2/e2) ... ; exponents (e1 vertical, e2 around) < 1 are boxy.
+
+    ``planar_uv`` projects the texture from above (u = x, v = y) instead of wrapping it around, so
+    patterns on flat-topped cushions stay straight instead of converging to a pole.
+    """
     ax, ay, az = half_size
     e1, e2 = exponents
     eta = np.linspace(-np.pi / 2, np.pi / 2, rows + 1)[:, None]
@@ -210,8 +214,13 @@ def superellipsoid(half_size, exponents, material: Material, rows: int = 24, seg
     x = ax * ce * spow(np.cos(omega), e2)
     y = ay * ce * spow(np.sin(omega), e2)
     z = az * np.broadcast_to(se, x.shape)
-    rings = np.stack([x, y, z], axis=-1) + np.asarray(centre, float)
-    return grid_part(rings, material)
+    rings = np.stack([x, y, z], axis=-1)
+    part = grid_part(rings + np.asarray(centre, float), material)
+    if planar_uv:
+        flat = np.concatenate([rings, rings[:, :1]], axis=1).reshape(-1, 3)
+        part.uv = np.clip(0.5 + 0.5 * flat[:, :2] / np.array([ax, ay]), 0.0, 1.0)
+        part.chart_m = (2.0 * ax, 2.0 * ay)
+    return part
 
 
 def blob(rng: np.random.Generator, radii, material: Material, roughness: float = 0.25,

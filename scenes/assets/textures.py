@@ -153,8 +153,8 @@ def planks(canvas: Canvas, rng: np.random.Generator) -> np.ndarray:
     board = row * per_row + np.minimum((xs / board_len).astype(int), per_row - 1)
     tint = rng.uniform(0.8, 1.15, size=rows * per_row)
     rgb = _shade(rgb, tint[board])
-    gap = 0.002
-    in_gap = ((y % board_w) < gap) | ((xs % board_len) < gap)
+    half_gap = 0.001  # gaps straddle the joints, so the texture wraps seamlessly
+    in_gap = (np.abs((y + half_gap) % board_w) < 2 * half_gap) | ((xs + half_gap) % board_len < 2 * half_gap)
     rgb[in_gap] *= 0.35
     return rgb
 
@@ -172,9 +172,9 @@ def tiles(canvas: Canvas, rng: np.random.Generator, size_m=None) -> np.ndarray:
     rgb = np.where(((tx + ty) % 2 == 0)[..., None], a, b)
     tint = rng.uniform(0.9, 1.08, size=(n_x, n_y))
     rgb = _shade(rgb, tint[tx, ty] * (0.92 + 0.16 * fbm(rng, canvas, 0.05)))
-    grout = 0.004
-    fx = (x / canvas.width_m * n_x) % 1.0 * (canvas.width_m / n_x)
-    fy = (y / canvas.height_m * n_y) % 1.0 * (canvas.height_m / n_y)
+    grout = 0.004  # centred on the tile joints, so the texture wraps seamlessly
+    fx = (x / canvas.width_m * n_x + 0.5 * grout * n_x / canvas.width_m) % 1.0 * (canvas.width_m / n_x)
+    fy = (y / canvas.height_m * n_y + 0.5 * grout * n_y / canvas.height_m) % 1.0 * (canvas.height_m / n_y)
     in_grout = (fx < grout) | (fy < grout)
     rgb[in_grout] = random_colour(rng, sat=(0.0, 0.1), val=(0.45, 0.75))
     return rgb
@@ -210,23 +210,35 @@ def stripes(canvas: Canvas, rng: np.random.Generator, colours, width_m=None, ver
     return palette[band % len(palette)]
 
 
+def _stretch(noise: np.ndarray) -> np.ndarray:
+    """Noise rescaled to span [0, 1] (fractal sums cluster around 0.5)."""
+    return (noise - noise.min()) / max(float(np.ptp(noise)), 1e-12)
+
+
 def fabric(canvas: Canvas, rng: np.random.Generator, colour=None) -> np.ndarray:
-    """Woven fabric: a 3-5 mm weave, speckle (2 mm) and soft mottling; sometimes a plaid."""
+    """Woven fabric: plaid, stripes, two-tone heather or plain, over a 3-5 mm weave and mottling."""
     colour = random_colour(rng) if colour is None else colour
+    other = random_colour(rng)
     x, y = canvas.xy
     pitch = rng.uniform(0.003, 0.005)
     nx = max(1, round(canvas.width_m / pitch))
     ny = max(1, round(canvas.height_m / pitch))
     weave = np.sin(2 * np.pi * x / canvas.width_m * nx) * np.sin(2 * np.pi * y / canvas.height_m * ny)
     speckle = fbm(rng, canvas, 0.002, octaves=1)
-    mottle = fbm(rng, canvas, 0.08, octaves=2)
-    rgb = _solid(canvas, colour)
-    if rng.random() < 0.35:
-        other = random_colour(rng)
+    mottle = _stretch(fbm(rng, canvas, 0.08, octaves=2))
+    style = rng.random()
+    if style < 0.3:
         plaid = stripes(canvas, rng, [colour, other, colour, colour], width_m=rng.uniform(0.01, 0.03))
         plaid_v = stripes(canvas, rng, [colour, other, colour], width_m=rng.uniform(0.01, 0.03), vertical=True)
         rgb = 0.5 * (plaid + plaid_v)
-    return _shade(rgb, 0.8 + 0.08 * weave + 0.15 * speckle + 0.15 * mottle)
+    elif style < 0.55:
+        rgb = stripes(canvas, rng, [colour, other], width_m=rng.uniform(0.01, 0.04), vertical=rng.random() < 0.5)
+    elif style < 0.8:
+        heather = _stretch(fbm(rng, canvas, rng.uniform(0.01, 0.03), octaves=3))
+        rgb = _mix(colour, 0.5 * (colour + other), heather)
+    else:
+        rgb = _solid(canvas, colour)
+    return _shade(rgb, 0.75 + 0.12 * weave + 0.15 * speckle + 0.2 * mottle)
 
 
 def ceramic(canvas: Canvas, rng: np.random.Generator) -> np.ndarray:
@@ -249,6 +261,10 @@ def ceramic(canvas: Canvas, rng: np.random.Generator) -> np.ndarray:
         rgb[dx * dx + dy * dy < (0.3 * pitch) ** 2] = accent
     elif style == 2:
         rgb = checker(canvas, rng, colours=(glaze, accent))
+    else:  # two-tone dip glaze with a wavy boundary
+        wave = fbm(rng, canvas, (0.03, 1.0), octaves=2)
+        level = canvas.height_m * (rng.uniform(0.3, 0.6) + 0.15 * (wave - 0.5))
+        rgb[y < level] = accent
     return _shade(rgb, 0.9 + 0.15 * fbm(rng, canvas, 0.02, octaves=2))
 
 

@@ -32,23 +32,24 @@ def _schedule(rng, objects=4, max_keyframes=6, frames=3, height=48, width=64):
         u0, v0 = rng.integers(0, width // 2), rng.integers(0, height // 2)
         boxes[k, :count] = [u0, v0, rng.integers(u0 + 1, width + 1), rng.integers(v0 + 1, height + 1)]
     instance = np.arange(1, objects + 1, dtype=np.int32)
-    world_to_cube = np.zeros((objects, 3, 4))
-    for k in range(objects):
+    slots = rng.permutation(objects + 2)[:objects].astype(np.int32)  # model rows need not follow batch order
+    world_to_cube = np.zeros((objects + 2, 3, 4))
+    for k in range(objects + 2):
         world_to_cube[k, :3, :3] = np.diag(rng.uniform(0.5, 1.5, 3))
         world_to_cube[k, :3, 3] = rng.uniform(-0.5, 1.5, 3)
-    return keyframes, boxes, instance, world_to_cube
+    return keyframes, boxes, instance, slots, world_to_cube
 
 
 def _run(dtype, store, schedule, rays, seed, step, sigma=0.05 / 3):
     runtime.init("cpu")
     rgb, depth, instance, pose = store
-    keyframes, boxes, object_instance, world_to_cube = schedule
+    keyframes, boxes, object_instance, object_slot, world_to_cube = schedule
     batch = RayBatch(len(object_instance), rays, S, dtype)
     w2c = ti.ndarray(dtype, world_to_cube.shape)
     w2c.from_numpy(world_to_cube.astype(np.float64 if dtype == ti.f64 else np.float32))
     arrays = []
     for host, kind in ((rgb, ti.u8), (depth, ti.f32), (instance, ti.i32), (pose, ti.f32),
-                       (keyframes, ti.i32), (boxes, ti.i32), (object_instance, ti.i32)):
+                       (keyframes, ti.i32), (boxes, ti.i32), (object_instance, ti.i32), (object_slot, ti.i32)):
         device = ti.ndarray(kind, host.shape)
         device.from_numpy(host)
         arrays.append(device)
@@ -82,7 +83,7 @@ def test_sampler_draws_follow_the_specification():
     # 13 of 14 samples are Gaussian around the depth: per ray at least 12 of them fall within 4 sigma.
     assert np.mean(near_surface.sum(axis=1) >= S - 2) > 0.99
     assert abs(np.std(offsets[near_surface]) - sigma) < 0.1 * sigma
-    keyframes, boxes, _, _ = schedule
+    keyframes, boxes = schedule[:2]
     u_range = boxes[0, 0, 2] - boxes[0, 0, 0]
     assert u_range > 0
 

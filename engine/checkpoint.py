@@ -1,0 +1,64 @@
+"""Checkpoints: one atomic .npz holding every array of the mapper state plus a JSON header."""
+import io
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from engine.atomic_io import write_bytes
+
+FORMAT_VERSION = 1
+_HEADER = "__header__"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, truncated or of another format version."""
+
+
+def flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    """{'a': {'b': array}} -> {'a/b': array}; only arrays are kept."""
+    flat = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten(value, name + "/"))
+        else:
+            flat[name] = np.asarray(value)
+    return flat
+
+
+def unflatten(flat: dict[str, np.ndarray]) -> dict:
+    tree: dict = {}
+    for name, value in flat.items():
+        node = tree
+        *parents, leaf = name.split("/")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return tree
+
+
+def save(path: str | os.PathLike, arrays: dict, header: dict) -> None:
+    buffer = io.BytesIO()
+    flat = flatten(arrays)
+    flat[_HEADER] = np.frombuffer(json.dumps({"version": FORMAT_VERSION, **header}).encode(), np.uint8)
+    np.savez(buffer, **flat)
+    write_bytes(path, buffer.getvalue())
+
+
+def load(path: str | os.PathLike) -> tuple[dict, dict]:
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no checkpoint")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            flat = {name: data[name] for name in data.files}
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({error})") from error
+    if _HEADER not in flat:
+        raise CheckpointError(f"{path}: not a priormap checkpoint (no header)")
+    header = json.loads(flat.pop(_HEADER).tobytes().decode())
+    if header.get("version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format {header.get('version')}, expected {FORMAT_VERSION}")
+    return unflatten(flat), header

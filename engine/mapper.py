@@ -1,0 +1,318 @@
+"""The online object-level mapper: `Mapper.step(frame)` advances every object model by one frame.
+
+Per frame (paper §3.1 and supplementary):
+  1. optional depth/mask clean-up (noisy data);
+  2. Warp: masked depth -> per-object voxel clouds and boxes; objects whose mask reaches
+     `min_mask_pixels` are created, objects whose box grew get their grids resampled into the
+     new box (or re-initialised, for the ablation);
+  3. the frame is stored once on the device and registered as a keyframe for the objects whose
+     turn it is (vMAP policy);
+  4. `steps_per_frame` optimisation steps of all objects at once: one sampler launch, one
+     training launch and one AdamW launch per model kind, whatever the number of objects.
+The background (instance 0) is a second, larger grid model with its own keyframe rate and ray
+budget, trained by the same kernels.
+"""
+import dataclasses
+import time
+
+import numpy as np
+import taichi as ti
+
+from engine.config import MapperConfig
+from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
+from engine.meshing import extract_mesh
+from engine.objects import ObjectRecord, cube_transform
+from engine.preprocess import clean_frame
+from kernels.reference.losses import LossConfig as KernelLossConfig
+from kernels.reference.pointcloud import ObjectCloudConfig
+from kernels.spec import ModelSpec
+from kernels.taichi.adamw import AdamWConfig, adamw_step
+from kernels.taichi.neural_field import build_kernels
+from kernels.taichi.params import ObjectModels
+from kernels.taichi.resample import resample_grids
+from kernels.taichi.sampler import RayBatch, build_sampler
+from kernels.warp.pointcloud import ObjectClouds
+
+BACKGROUND_ID = 0
+PHASES = ("data", "warp", "optimisation", "meshing")
+
+
+def _sync() -> None:
+    ti.sync()
+
+
+@dataclasses.dataclass
+class StepReport:
+    frame_index: int
+    timings_ms: dict
+    """Wall time per phase (data, warp, optimisation), synchronised with the device."""
+    losses: dict
+    """instance id -> (depth, colour, mask, total) loss terms of the frame's last step."""
+    created: list
+    grew: list
+    skipped: dict
+    """instance id -> mask pixels of objects seen below `min_mask_pixels` this frame."""
+
+
+class ModelGroup:
+    """One kind of model (objects, or the background) with its kernels, rays and optimiser."""
+
+    def __init__(self, spec: ModelSpec, dtype, rays: int, capacity: int):
+        self.spec = spec
+        self.dtype = dtype
+        self.rays = rays
+        self.models = ObjectModels(spec, dtype, capacity=capacity)
+        self.kernels = build_kernels(spec, dtype)
+        self.sampler = build_sampler(spec.samples_per_ray, dtype)
+        self._batches: dict[int, RayBatch] = {}
+
+    def batch(self, count: int) -> RayBatch:
+        if count not in self._batches:
+            self._batches[count] = RayBatch(count, self.rays, self.spec.samples_per_ray, self.dtype)
+        return self._batches[count]
+
+
+class Mapper:
+    """Online mapper over a batched state of all objects; see the module docstring."""
+
+    def __init__(self, config: MapperConfig, intrinsics, height: int, width: int, warp_device: str = "cpu"):
+        self.config = config
+        self.intrinsics = intrinsics
+        self.height, self.width = height, width
+        self.dtype = ti.f64 if config.dtype == "f64" else ti.f32
+        sampling = config.sampling
+        spec = config.model.spec(sampling.samples_per_ray)
+        self.objects_group = ModelGroup(spec, self.dtype, sampling.rays_per_object, capacity=8)
+        self.background_group = None
+        if config.background.enabled:
+            background_spec = dataclasses.replace(spec, grid_levels=config.background.grid_levels,
+                                                  grid_base_resolution=config.background.grid_base_resolution)
+            self.background_group = ModelGroup(background_spec, self.dtype, config.background.rays, capacity=1)
+        cloud_config = ObjectCloudConfig(voxel_size=config.objects.voxel_size_m,
+                                         min_mask_pixels=config.objects.min_mask_pixels,
+                                         box_margin=config.objects.box_margin_frac)
+        self.clouds = ObjectClouds(cloud_config, device=warp_device)
+        # The background reuses the object-cloud kernels: its pixels become "instance 1" of a
+        # second, coarser cloud, so its box grows by the same rule.
+        self.background_clouds = ObjectClouds(dataclasses.replace(cloud_config, voxel_size=0.05, max_voxels=65536),
+                                              device=warp_device, initial_objects=1)
+        self.store = FrameStore(height, width)
+        self.keyframes = KeyframeBuffers(self.store, config.keyframes, seed=config.seed)
+        self.records: dict[int, ObjectRecord] = {}
+        self.background_record: ObjectRecord | None = None
+        self.frames_seen = 0
+        self.step_count = 0
+        self.kernel_loss = KernelLossConfig(color_weight=config.loss.color_weight, mask_weight=config.loss.mask_weight,
+                                            depth_variance_epsilon=config.loss.depth_variance_eps_m2)
+        optim = config.optim
+        self.adamw = AdamWConfig(lr_grids=optim.grid_lr, lr_mlps=optim.mlp_lr, weight_decay_grids=optim.weight_decay,
+                                 weight_decay_mlps=optim.weight_decay, beta1=optim.beta1, beta2=optim.beta2,
+                                 eps=optim.eps)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _object_seed(self, instance_id: int, salt: int = 0) -> int:
+        return int(np.random.SeedSequence([self.config.seed, instance_id, salt]).generate_state(1)[0])
+
+    def _create(self, instance_id: int, lower, upper, frame_index: int) -> ObjectRecord:
+        group = self.objects_group
+        slot = len(self.records)
+        if slot >= group.models.capacity:
+            group.models.grow(slot + 1)
+        record = ObjectRecord(instance_id=instance_id, slot=slot, created_frame=frame_index,
+                              lower=np.asarray(lower, np.float64), upper=np.asarray(upper, np.float64))
+        group.models.initialise([slot], seed=self._object_seed(instance_id))
+        group.models.set_transform(slot, record.world_to_cube())
+        self.records[instance_id] = record
+        return record
+
+    def _grow(self, group: ModelGroup, record: ObjectRecord, lower, upper) -> None:
+        record.lower = np.asarray(lower, np.float64)
+        record.upper = np.asarray(upper, np.float64)
+        record.growths += 1
+        resample_grids(group.models, [record.slot], record.world_to_cube()[None],
+                       seed=self._object_seed(record.instance_id, record.growths),
+                       reinitialise=self.config.objects.reinitialise_on_growth)
+
+    def _update_boxes(self, clouds: ObjectClouds, ids, group: ModelGroup, frame_index: int, background: bool):
+        created, grew = [], []
+        if len(ids) == 0:
+            return created, grew
+        boxes = clouds.boxes()
+        row_of = {int(i): row for row, i in enumerate(boxes.instance_ids)}
+        for instance_id in ids:
+            row = row_of[int(instance_id)]
+            if not boxes.has_box[row]:
+                continue
+            lower, upper = boxes.lower[row], boxes.upper[row]
+            if background:
+                if self.background_record is None:
+                    self.background_record = ObjectRecord(BACKGROUND_ID, 0, frame_index, lower.copy(), upper.copy())
+                    group.models.initialise([0], seed=self._object_seed(BACKGROUND_ID))
+                    group.models.set_transform(0, self.background_record.world_to_cube())
+                    created.append(BACKGROUND_ID)
+                else:
+                    self._grow(group, self.background_record, lower, upper)
+                    grew.append(BACKGROUND_ID)
+            elif int(instance_id) not in self.records:
+                self._create(int(instance_id), lower, upper, frame_index)
+                created.append(int(instance_id))
+            else:
+                self._grow(group, self.records[int(instance_id)], lower, upper)
+                grew.append(int(instance_id))
+        return created, grew
+
+    # ------------------------------------------------------------------ one frame
+    def step(self, frame) -> StepReport:
+        config = self.config
+        frame_index = self.frames_seen
+        timings = {}
+        start = time.perf_counter()
+        depth, instance = clean_frame(np.asarray(frame.depth, np.float32), np.asarray(frame.instance, np.int32),
+                                      config.preprocess)
+        rgb_u8 = np.clip(np.rint(np.asarray(frame.rgb, np.float32) * 255.0), 0, 255).astype(np.uint8)
+        timings["data"] = (time.perf_counter() - start) * 1e3
+
+        start = time.perf_counter()
+        report = self.clouds.integrate(depth, instance, self.intrinsics, frame.T_wc)
+        created, grew = self._update_boxes(self.clouds, report.grew, self.objects_group, frame_index, False)
+        skipped = {int(i): int(n) for i, n in report.pixel_counts.items()
+                   if n < config.objects.min_mask_pixels and int(i) not in self.records}
+        background_ids = []
+        if self.background_group is not None:
+            background_mask = ((instance == BACKGROUND_ID) & (depth > 0)).astype(np.int32)
+            background_report = self.background_clouds.integrate(depth, background_mask, self.intrinsics, frame.T_wc)
+            bg_created, bg_grew = self._update_boxes(self.background_clouds, background_report.grew,
+                                                     self.background_group, frame_index, True)
+            created += bg_created
+            grew += bg_grew
+            if self.background_record is not None and BACKGROUND_ID in np.unique(instance):
+                background_ids = [BACKGROUND_ID]
+        visible = [int(i) for i in report.counted if int(i) in self.records]
+        for instance_id in visible:
+            self.records[instance_id].last_seen_frame = frame_index
+        _sync()
+        timings["warp"] = (time.perf_counter() - start) * 1e3
+
+        start = time.perf_counter()
+        slot = self.store.add(frame_index, rgb_u8, depth, instance, frame.T_wc)
+        boxes2d = enlarged_boxes(instance, visible + background_ids, config.sampling)
+        self.keyframes.add_frame(frame_index, slot, boxes2d)
+        losses = {}
+        for step in range(config.optim.steps_per_frame):
+            losses = self._optimise(frame_index, step)
+            self.step_count += 1
+        self._update_pauses(frame_index, visible, losses)
+        _sync()
+        timings["optimisation"] = (time.perf_counter() - start) * 1e3
+        self.frames_seen += 1
+        return StepReport(frame_index, timings, losses, created, grew, skipped)
+
+    def _active_records(self) -> list[ObjectRecord]:
+        return [record for record in sorted(self.records.values(), key=lambda r: r.slot) if not record.paused]
+
+    def _optimise(self, frame_index: int, step: int) -> dict:
+        losses = {}
+        jobs = []
+        records = self._active_records()
+        if records:
+            jobs.append((self.objects_group, records))
+        if self.background_group is not None and self.background_record is not None:
+            jobs.append((self.background_group, [self.background_record]))
+        for group, group_records in jobs:
+            ids = [record.instance_id for record in group_records]
+            slots = np.array([record.slot for record in group_records], np.int32)
+            keyframe_slots, keyframe_boxes = self.keyframes.schedule(ids, self.config.sampling.keyframes_per_step,
+                                                                     frame_index, step)
+            batch = group.batch(len(ids))
+            fx, fy, cx, cy = (float(self.intrinsics.fx), float(self.intrinsics.fy),
+                              float(self.intrinsics.cx), float(self.intrinsics.cy))
+            sigma = self.config.sampling.surface_band_m / 3.0
+            models = group.models
+            group.sampler(*self.store.arrays(), keyframe_slots, keyframe_boxes, np.array(ids, np.int32), slots,
+                          models.world_to_cube, fx, fy, cx, cy, sigma, self.config.seed & 0xFFFFFFFF,
+                          self.step_count & 0xFFFFFFFF, self.config.sampling.near_limit_m, *batch.arrays())
+            terms = group.kernels.train_step(
+                models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color, models.world_to_cube,
+                models.grad_grid_shape, models.grad_grid_color, models.grad_mlp_geometry, models.grad_mlp_color,
+                slots, *batch.arrays(), config=self.kernel_loss)
+            active = np.zeros(models.capacity, np.int32)
+            active[slots] = (keyframe_slots[:, 0] >= 0).astype(np.int32)
+            adamw_step(models, active, self.adamw)
+            if step == self.config.optim.steps_per_frame - 1:
+                values = terms.to_numpy()
+                for row, instance_id in enumerate(ids):
+                    losses[instance_id] = tuple(float(v) for v in values[row])
+        return losses
+
+    def _update_pauses(self, frame_index: int, visible: list, losses: dict) -> None:
+        objects = self.config.objects
+        for record in self.records.values():
+            if record.instance_id in losses:
+                record.loss_history = (record.loss_history + [losses[record.instance_id][3]])[-objects.pause_patience_frames:]
+            if not objects.pause_converged:
+                continue
+            if record.instance_id in visible:
+                record.paused = False
+                continue
+            history = record.loss_history
+            unseen = frame_index - record.last_seen_frame
+            if unseen >= objects.pause_patience_frames and len(history) >= objects.pause_patience_frames:
+                # Converged: the loss no longer moves by more than 1 % over the patience window.
+                if max(history) - min(history) <= 0.01 * max(abs(np.mean(history)), 1e-12):
+                    record.paused = True
+
+    # ------------------------------------------------------------------ queries
+    def object_ids(self) -> list[int]:
+        return sorted(self.records)
+
+    def keyframe_bytes(self) -> int:
+        return self.store.live_bytes
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> tuple[dict, dict]:
+        """(arrays, JSON header) holding everything needed to continue the run bit for bit."""
+        arrays = {"objects": self.objects_group.models.state_dict(), "store": self.store.state_dict(),
+                  "clouds": self.clouds.state_dict(), "background_clouds": self.background_clouds.state_dict()}
+        if self.background_group is not None:
+            arrays["background"] = self.background_group.models.state_dict()
+        header = {
+            "frames_seen": self.frames_seen,
+            "step_count": self.step_count,
+            "records": [record.to_json() for record in self.records.values()],
+            "background_record": None if self.background_record is None else self.background_record.to_json(),
+            "keyframes": self.keyframes.state(),
+        }
+        return arrays, header
+
+    def load_state_dict(self, arrays: dict, header: dict) -> None:
+        self.objects_group.models.load_state_dict(arrays["objects"])
+        if self.background_group is not None:
+            self.background_group.models.load_state_dict(arrays["background"])
+        self.store.load_state_dict(arrays["store"])
+        self.clouds.load_state_dict(arrays["clouds"])
+        self.background_clouds.load_state_dict(arrays["background_clouds"])
+        self.frames_seen = int(header["frames_seen"])
+        self.step_count = int(header["step_count"])
+        self.records = {}
+        for data in header["records"]:
+            record = ObjectRecord.from_json(data)
+            self.records[record.instance_id] = record
+        background = header["background_record"]
+        self.background_record = None if background is None else ObjectRecord.from_json(background)
+        self.keyframes.load_state(header["keyframes"])
+
+    # ------------------------------------------------------------------ meshes
+    def extract_meshes(self, warp_device: str = "cpu") -> dict:
+        """instance id -> coloured world-frame mesh (None where a model holds no surface yet)."""
+        meshing = self.config.meshing
+        meshes = {}
+        for instance_id, record in sorted(self.records.items()):
+            meshes[instance_id] = extract_mesh(self.objects_group, record.slot, meshing.voxel_size_m,
+                                               meshing.max_lattice_side, warp_device)
+        return meshes
+
+    def extract_background_mesh(self, warp_device: str = "cpu"):
+        if self.background_group is None or self.background_record is None:
+            return None
+        meshing = self.config.meshing
+        return extract_mesh(self.background_group, 0, meshing.voxel_size_m, meshing.max_lattice_side, warp_device)

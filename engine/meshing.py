@@ -1,0 +1,57 @@
+"""Coloured meshes from object models: occupancy on a lattice -> marching cubes -> colour MLP."""
+import numpy as np
+import trimesh
+
+from engine.objects import cube_to_world
+from kernels.warp.marching_cubes import marching_cubes
+
+QUERY_CHUNK = 1 << 21
+"""Points per query launch: bounds the scratch memory of one launch (~130 floats per point)."""
+
+
+def lattice_side(world_to_cube: np.ndarray, voxel_size_m: float, max_side: int) -> int:
+    """Lattice vertices per side for a cube of the transform's size at `voxel_size_m` spacing."""
+    cube_side_m = 1.0 / np.linalg.norm(world_to_cube[:, :3], axis=1).max()
+    return int(np.clip(np.ceil(cube_side_m / voxel_size_m) + 1, 8, max_side))
+
+
+def _query(group, points: np.ndarray, slot: int, points_are_world: bool):
+    models, kernels = group.models, group.kernels
+    occupancy = np.empty(len(points), np.float64)
+    rgb = np.empty((len(points), 3), np.float64)
+    for start in range(0, len(points), QUERY_CHUNK):
+        chunk = np.ascontiguousarray(points[start:start + QUERY_CHUNK], kernels.numpy_dtype)
+        index = np.full(len(chunk), slot, np.int32)
+        occ, col = kernels.query(models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color,
+                                 models.world_to_cube, chunk, index, points_are_world)
+        occupancy[start:start + len(chunk)] = occ.to_numpy()[: len(chunk)]
+        rgb[start:start + len(chunk)] = col.to_numpy()[: len(chunk)]
+    return occupancy, rgb
+
+
+def extract_mesh(group, slot: int, voxel_size_m: float, max_side: int = 256,
+                 warp_device: str = "cpu") -> trimesh.Trimesh | None:
+    """The 0.5-level set of one model's occupancy, in world coordinates, vertex-coloured.
+
+    Returns None when the model holds no surface (every lattice value on one side of 0.5).
+    """
+    world_to_cube = group.models.transforms([slot])[0]
+    n = lattice_side(world_to_cube, voxel_size_m, max_side)
+    axis = np.linspace(0.0, 1.0, n)
+    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    occupancy, _ = _query(group, grid, slot, points_are_world=False)
+    lattice_to_cube = np.diag([1.0 / (n - 1)] * 3 + [1.0])
+    lattice_to_world = cube_to_world(world_to_cube) @ lattice_to_cube
+    vertices, faces = marching_cubes(occupancy.reshape(n, n, n), lattice_to_world, device=warp_device)
+    if len(faces) == 0:
+        return None
+    _, rgb = _query(group, vertices, slot, points_are_world=True)
+    colors = np.concatenate([np.clip(np.rint(rgb * 255), 0, 255), np.full((len(rgb), 1), 255)], axis=1)
+    return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors.astype(np.uint8), process=False)
+
+
+def scene_mesh(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    meshes = [mesh for mesh in meshes if mesh is not None and len(mesh.faces)]
+    if not meshes:
+        return trimesh.Trimesh()
+    return trimesh.util.concatenate(meshes)

@@ -1,0 +1,71 @@
+"""Object records and the object frame: box -> similarity transform world -> unit grid cube."""
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class ObjectRecord:
+    """What the mapper knows of one object besides its model parameters."""
+
+    instance_id: int
+    slot: int
+    """Row of the object's parameters in the batched model arrays."""
+    created_frame: int
+    lower: np.ndarray
+    """Box minimum in the object frame, metres."""
+    upper: np.ndarray
+    """Box maximum in the object frame, metres."""
+    rotation: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
+    """World -> object rotation (identity for objects started from scratch)."""
+    translation: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    """World -> object translation."""
+    last_seen_frame: int = -1
+    growths: int = 0
+    paused: bool = False
+    loss_history: list = dataclasses.field(default_factory=list)
+    """Total loss of the last few frames (for pausing converged objects)."""
+
+    def world_to_cube(self) -> np.ndarray:
+        return cube_transform(self.lower, self.upper, self.rotation, self.translation)
+
+    def to_json(self) -> dict:
+        out = dataclasses.asdict(self)
+        for key in ("lower", "upper", "rotation", "translation"):
+            out[key] = np.asarray(out[key]).tolist()
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict) -> "ObjectRecord":
+        data = dict(data)
+        for key in ("lower", "upper", "rotation", "translation"):
+            data[key] = np.asarray(data[key], np.float64)
+        return cls(**data)
+
+
+def cube_transform(lower, upper, rotation=None, translation=None) -> np.ndarray:
+    """3x4 similarity [A | b] mapping the box's bounding cube to [0, 1]^3.
+
+    The cube has the box's longest side and the box's centre, so grid cells stay cubic (a
+    similarity, DESIGN §2) and rotated library objects compose with it cleanly.
+    x_cube = (R x_world + t - corner) / side.
+    """
+    lower = np.asarray(lower, np.float64)
+    upper = np.asarray(upper, np.float64)
+    rotation = np.eye(3) if rotation is None else np.asarray(rotation, np.float64)
+    translation = np.zeros(3) if translation is None else np.asarray(translation, np.float64)
+    side = float(np.max(upper - lower))
+    if not np.isfinite(side) or side <= 0:
+        raise ValueError(f"degenerate box lower={lower} upper={upper}")
+    corner = 0.5 * (lower + upper) - 0.5 * side
+    transform = np.zeros((3, 4))
+    transform[:, :3] = rotation / side
+    transform[:, 3] = (translation - corner) / side
+    return transform
+
+
+def cube_to_world(world_to_cube: np.ndarray) -> np.ndarray:
+    """4x4 inverse of a 3x4 world -> cube map."""
+    full = np.eye(4)
+    full[:3] = world_to_cube
+    return np.linalg.inv(full)

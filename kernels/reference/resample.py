@@ -1,0 +1,115 @@
+"""Reference trilinear grid sampling and grid resampling after an object's box changes.
+
+Trilinear sampling of one level with N vertices per side: a cube point p in [0, 1]^3 (clamped to
+it) has index coordinates u = p * (N - 1); its cell corner is i0 = min(floor(u), N - 2) and its
+weights come from f = u - i0, so u = N - 1 on the far face uses the last cell with f = 1.
+
+Resampling (paper §3, "Updating feature grids with new views"): when object k's world->cube map
+changes from S_old to S_new, vertex v of the new grid (level l, cube position i / (N_l - 1)) is
+mapped new cube -> world -> old cube and takes the trilinearly interpolated value of the OLD grid
+of the same level there. In index units the map is u = M i + (N_l - 1) t with (M, t) the
+new-cube -> old-cube affine map (`relative_transform`). A vertex is inside the old grid when every
+coordinate of u lies in [-INSIDE_TOLERANCE_CELLS, N_l - 1 + INSIDE_TOLERANCE_CELLS] (u is then
+clamped to the grid); a vertex outside takes a fresh value from
+`kernels.reference.init.fresh_grid_values(spec, seed, slot)`. With `reinitialise` every vertex is
+fresh (the "reinitialise grids" ablation). AdamW moments of the grids are resampled with the same
+weights (zero outside), or zeroed when `carry_moments` is off or the grid is reinitialised.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from kernels.spec import ModelSpec
+
+INSIDE_TOLERANCE_CELLS = 1e-3
+"""How far (in cells of the level) outside the old grid a vertex may fall and still count as
+inside; absorbs rounding when old and new boxes share a face, so every backend and precision
+makes the same inside/outside decision."""
+
+GRID_CHANNELS = ("grid_shape", "grid_color")
+MOMENT_CHANNELS = ("adam_m_grid_shape", "adam_v_grid_shape", "adam_m_grid_color", "adam_v_grid_color")
+
+
+def level_vertex_indices(n: int) -> np.ndarray:
+    """[n^3, 3] integer (ix, iy, iz) of a level's vertices in flat order (x fastest)."""
+    iz, iy, ix = np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij")
+    return np.stack([ix.ravel(), iy.ravel(), iz.ravel()], axis=1)
+
+
+def interpolate_level_at_indices(level_values: np.ndarray, n: int, u: np.ndarray) -> np.ndarray:
+    """Trilinear value of a flat level (n^3 values) at index coordinates u [P, 3] (clamped to the grid)."""
+    level_values = np.asarray(level_values, np.float64)
+    u = np.clip(np.asarray(u, np.float64), 0.0, n - 1.0)
+    i0 = np.minimum(np.floor(u).astype(np.int64), n - 2)
+    f = u - i0
+    result = np.zeros(len(u))
+    for corner in range(8):
+        offset = np.array([(corner >> 0) & 1, (corner >> 1) & 1, (corner >> 2) & 1])
+        weight = np.prod(np.where(offset == 1, f, 1.0 - f), axis=1)
+        ix, iy, iz = (i0 + offset).T
+        result += weight * level_values[(iz * n + iy) * n + ix]
+    return result
+
+
+def trilinear_sample_level(level_values: np.ndarray, n: int, points_cube: np.ndarray) -> np.ndarray:
+    """Trilinear value of a flat level (n^3 values, x fastest) at cube points [P, 3] in [0, 1]^3."""
+    return interpolate_level_at_indices(level_values, n, np.asarray(points_cube, np.float64) * (n - 1))
+
+
+def encode_grid(grid: np.ndarray, spec: ModelSpec, points_cube: np.ndarray) -> np.ndarray:
+    """[P, L] embedding of cube points: one trilinear sample per level of a flat grid [G]."""
+    return np.stack([trilinear_sample_level(grid[offset:offset + n**3], n, points_cube)
+                     for n, offset in zip(spec.resolutions, spec.level_offsets)], axis=1)
+
+
+def relative_transform(old_world_to_cube: np.ndarray, new_world_to_cube: np.ndarray):
+    """(M [3, 3], t [3]) with x_old_cube = M x_new_cube + t, from two 3x4 maps [A | b].
+
+    Equal A give M = I exactly (not up to rounding), so an unchanged or translated box keeps
+    vertex-aligned samples exact.
+    """
+    old = np.asarray(old_world_to_cube, np.float64)
+    new = np.asarray(new_world_to_cube, np.float64)
+    a_old, b_old, a_new, b_new = old[:, :3], old[:, 3], new[:, :3], new[:, 3]
+    if np.array_equal(a_old, a_new):
+        linear = np.eye(3)
+    else:
+        linear = a_old @ np.linalg.inv(a_new)
+    return linear, b_old - linear @ b_new
+
+
+def resample_level(level_values: np.ndarray, n: int, linear: np.ndarray, offset: np.ndarray,
+                   fresh: np.ndarray | None):
+    """(new level values, inside mask) for one level; `fresh` [n^3] fills outside vertices (None -> 0)."""
+    u = level_vertex_indices(n) @ np.asarray(linear).T + (n - 1) * np.asarray(offset)
+    tol = INSIDE_TOLERANCE_CELLS
+    inside = np.all((u >= -tol) & (u <= n - 1 + tol), axis=1)
+    values = np.zeros(n**3) if fresh is None else np.array(fresh, np.float64)
+    values[inside] = interpolate_level_at_indices(level_values, n, u[inside])
+    return values, inside
+
+
+def resample_object(values: dict, spec: ModelSpec, old_world_to_cube: np.ndarray, new_world_to_cube: np.ndarray,
+                    fresh: np.ndarray, reinitialise: bool = False, carry_moments: bool = True) -> dict:
+    """New grid channels of one object.
+
+    values: GRID_CHANNELS and MOMENT_CHANNELS -> [G] arrays; fresh: [2, G] (shape, colour) from
+    `fresh_grid_values`. Returns the same keys, float64.
+    """
+    linear, offset = relative_transform(old_world_to_cube, new_world_to_cube)
+    out = {}
+    for channel in GRID_CHANNELS + MOMENT_CHANNELS:
+        is_grid = channel in GRID_CHANNELS
+        fresh_row = fresh[GRID_CHANNELS.index(channel)] if is_grid else None
+        if not is_grid and (reinitialise or not carry_moments):
+            out[channel] = np.zeros(spec.grid_size)
+            continue
+        if reinitialise:
+            out[channel] = np.array(fresh_row, np.float64)
+            continue
+        levels = []
+        for n, start in zip(spec.resolutions, spec.level_offsets):
+            level_fresh = None if fresh_row is None else fresh_row[start:start + n**3]
+            levels.append(resample_level(values[channel][start:start + n**3], n, linear, offset, level_fresh)[0])
+        out[channel] = np.concatenate(levels)
+    return out

@@ -1,0 +1,604 @@
+"""Per-object voxel clouds and box growth from masked depth, in Warp (once per frame).
+
+Semantics (pixel counts, voxel clouds, the max_voxels bound by coarsening, the stray-pixel rule
+and box growth) are specified in `kernels.reference.pointcloud` and `kernels.reference.boxes`;
+`ObjectClouds` here gives the same results as `ReferenceObjectClouds`, with all objects of a frame
+handled in a fixed number of launches.
+
+Storage: each object slot owns a fixed open-addressing hash table of `table_size` voxel entries
+(the next power of two >= 2 * max_voxels, so the load stays <= 1/2 and probes are short), keyed
+by the voxel index packed into an int64. A frame is first accumulated into per-entry `pending`
+counters; if an object's distinct voxels would exceed max_voxels, its table is rebuilt at twice
+the voxel size (pending entries dropped) and its pixels inserted again, so the committed cloud
+equals the reference's. Slots grow geometrically with the number of objects; kernel shapes are
+runtime values, so nothing recompiles.
+"""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from kernels.reference.boxes import grow_boxes
+from kernels.reference.geometry_inputs import MAX_INSTANCE_ID, as_depth, as_intrinsics, as_label_image, as_pose
+from kernels.reference.pointcloud import (
+    GrowthReport,
+    ObjectBoxes,
+    ObjectCloudConfig,
+    VoxelCloud,
+    check_object_frame,
+    sort_cloud,
+)
+from kernels.warp.camera import backproject_pixel, intrinsics_argument, pose_arguments
+
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["ObjectClouds", "ObjectCloudConfig", "GrowthReport", "ObjectBoxes", "VoxelCloud"]
+
+EMPTY = wp.constant(wp.int64(-1))
+KEY_BITS = 21
+KEY_OFFSET = 1 << (KEY_BITS - 1)
+KEY_OFFSET_W = wp.constant(KEY_OFFSET)
+KEY_MASK = wp.constant(wp.int64((1 << KEY_BITS) - 1))
+# Largest |voxel index| accepted; leaves room for the neighbour offsets.
+KEY_LIMIT = wp.constant(wp.float64(KEY_OFFSET - 2))
+# Probe limit of an insertion; with load <= 1/2 a chain this long does not occur for real data,
+# and if it does the object is treated as over capacity (coarsened), never silently truncated.
+MAX_PROBES = 512
+
+
+@wp.func
+def pack_key(i: int, j: int, k: int) -> wp.int64:
+    return (
+        wp.int64(i + KEY_OFFSET_W)
+        | (wp.int64(j + KEY_OFFSET_W) << wp.int64(21))
+        | (wp.int64(k + KEY_OFFSET_W) << wp.int64(42))
+    )
+
+
+@wp.func
+def unpack_key(key: wp.int64) -> wp.vec3i:
+    return wp.vec3i(
+        int(key & KEY_MASK) - KEY_OFFSET_W,
+        int((key >> wp.int64(21)) & KEY_MASK) - KEY_OFFSET_W,
+        int((key >> wp.int64(42)) & KEY_MASK) - KEY_OFFSET_W,
+    )
+
+
+@wp.func
+def hash_key(i: int, j: int, k: int, table_size: int) -> int:
+    h = (
+        wp.uint32(i + KEY_OFFSET_W) * wp.uint32(73856093)
+        ^ wp.uint32(j + KEY_OFFSET_W) * wp.uint32(19349663)
+        ^ wp.uint32(k + KEY_OFFSET_W) * wp.uint32(83492791)
+    )
+    return int(h & wp.uint32(table_size - 1))
+
+
+@wp.func
+def find_entry(keys: wp.array(dtype=wp.int64), base: int, table_size: int, i: int, j: int, k: int) -> int:
+    key = pack_key(i, j, k)
+    h = hash_key(i, j, k, table_size)
+    for probe in range(table_size):
+        index = base + ((h + probe) & (table_size - 1))
+        current = keys[index]
+        if current == key:
+            return index
+        if current == EMPTY:
+            return -1
+    return -1
+
+
+@wp.func
+def claim_entry(
+    keys: wp.array(dtype=wp.int64),
+    occupied: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    slot: int,
+    table_size: int,
+    max_voxels: int,
+    max_probes: int,
+    i: int,
+    j: int,
+    k: int,
+) -> int:
+    """Index of the entry of voxel (i, j, k) in the slot's table, inserting it if new; -1 if full."""
+    key = pack_key(i, j, k)
+    h = hash_key(i, j, k, table_size)
+    base = slot * table_size
+    for probe in range(max_probes):
+        index = base + ((h + probe) & (table_size - 1))
+        current = keys[index]
+        if current == key:
+            return index
+        if current == EMPTY:
+            previous = wp.atomic_cas(keys, index, EMPTY, key)
+            if previous == EMPTY:
+                count = wp.atomic_add(occupied, slot, 1)
+                if count + 1 > max_voxels:
+                    overflow[slot] = 1
+                return index
+            if previous == key:
+                return index
+    overflow[slot] = 1
+    return -1
+
+
+@wp.kernel
+def insert_pixels(
+    depth: wp.array2d(dtype=wp.float32),
+    instance: wp.array2d(dtype=wp.int32),
+    slot_of_id: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    voxel_size: wp.array(dtype=wp.float64),
+    intrinsics: wp.vec4d,
+    rotation: wp.mat33d,
+    translation: wp.vec3d,
+    table_size: int,
+    max_voxels: int,
+    max_probes: int,
+    keys: wp.array(dtype=wp.int64),
+    occupied: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    pending: wp.array(dtype=wp.int32),
+    pending_sums: wp.array(dtype=wp.vec3d),
+    out_of_range: wp.array(dtype=wp.int32),
+):
+    v, u = wp.tid()
+    instance_id = instance[v, u]
+    if instance_id <= 0:
+        return
+    slot = slot_of_id[instance_id]
+    if slot < 0:
+        return
+    if active[slot] == 0 or overflow[slot] != 0:
+        return
+    z = wp.float64(depth[v, u])
+    if z <= wp.float64(0.0):
+        return
+    point = backproject_pixel(u, v, z, intrinsics, rotation, translation)
+    size = voxel_size[slot]
+    fi = wp.floor(point[0] / size)
+    fj = wp.floor(point[1] / size)
+    fk = wp.floor(point[2] / size)
+    if wp.abs(fi) > KEY_LIMIT or wp.abs(fj) > KEY_LIMIT or wp.abs(fk) > KEY_LIMIT:
+        wp.atomic_add(out_of_range, 0, 1)
+        return
+    index = claim_entry(keys, occupied, overflow, slot, table_size, max_voxels, max_probes, int(fi), int(fj), int(fk))
+    if index < 0:
+        return
+    wp.atomic_add(pending, index, 1)
+    wp.atomic_add(pending_sums, index, point)
+
+
+@wp.kernel
+def commit_pending(
+    slots: wp.array(dtype=wp.int32),
+    table_size: int,
+    epoch: int,
+    pending: wp.array(dtype=wp.int32),
+    pending_sums: wp.array(dtype=wp.vec3d),
+    observations: wp.array(dtype=wp.int32),
+    frames: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=wp.vec3d),
+    created: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    index = slots[tid // table_size] * table_size + tid % table_size
+    count = pending[index]
+    if count == 0:
+        return
+    if observations[index] == 0:
+        created[index] = epoch
+    observations[index] = observations[index] + count
+    sums[index] = sums[index] + pending_sums[index]
+    frames[index] = frames[index] + 1
+    pending[index] = 0
+    pending_sums[index] = wp.vec3d()
+
+
+@wp.kernel
+def count_new_neighbours(
+    slots: wp.array(dtype=wp.int32),
+    table_size: int,
+    epoch: int,
+    keys: wp.array(dtype=wp.int64),
+    created: wp.array(dtype=wp.int32),
+    neighbours: wp.array(dtype=wp.int32),
+):
+    """Voxels created in `epoch` count their neighbours and add themselves to older neighbours."""
+    tid = wp.tid()
+    base = slots[tid // table_size] * table_size
+    index = base + tid % table_size
+    key = keys[index]
+    if key == EMPTY or created[index] != epoch:
+        return
+    ijk = unpack_key(key)
+    own = int(0)
+    for offset in range(27):
+        if offset != 13:
+            other = find_entry(
+                keys, base, table_size,
+                ijk[0] + offset // 9 - 1, ijk[1] + (offset // 3) % 3 - 1, ijk[2] + offset % 3 - 1,
+            )
+            if other >= 0:
+                own += 1
+                if created[other] != epoch:
+                    wp.atomic_add(neighbours, other, 1)
+    neighbours[index] = own
+
+
+@wp.kernel
+def clear_slots(
+    slots: wp.array(dtype=wp.int32),
+    table_size: int,
+    keys: wp.array(dtype=wp.int64),
+    observations: wp.array(dtype=wp.int32),
+    frames: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=wp.vec3d),
+    pending: wp.array(dtype=wp.int32),
+    pending_sums: wp.array(dtype=wp.vec3d),
+    neighbours: wp.array(dtype=wp.int32),
+    created: wp.array(dtype=wp.int32),
+    occupied: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    voxel_size: wp.array(dtype=wp.float64),
+):
+    """Empty the tables of `slots` and double their voxel size (the first half of a coarsening)."""
+    tid = wp.tid()
+    slot = slots[tid // table_size]
+    index = slot * table_size + tid % table_size
+    keys[index] = EMPTY
+    observations[index] = 0
+    frames[index] = 0
+    sums[index] = wp.vec3d()
+    pending[index] = 0
+    pending_sums[index] = wp.vec3d()
+    neighbours[index] = 0
+    created[index] = 0
+    if tid % table_size == 0:
+        occupied[slot] = 0
+        overflow[slot] = 0
+        voxel_size[slot] = voxel_size[slot] * wp.float64(2.0)
+
+
+@wp.kernel
+def reinsert_coarser(
+    slots: wp.array(dtype=wp.int32),
+    table_size: int,
+    max_voxels: int,
+    epoch: int,
+    old_keys: wp.array(dtype=wp.int64),
+    old_observations: wp.array(dtype=wp.int32),
+    old_frames: wp.array(dtype=wp.int32),
+    old_sums: wp.array(dtype=wp.vec3d),
+    keys: wp.array(dtype=wp.int64),
+    occupied: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    observations: wp.array(dtype=wp.int32),
+    frames: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=wp.vec3d),
+    created: wp.array(dtype=wp.int32),
+):
+    """Merge each committed voxel into its parent voxel of twice the size (floor(index / 2))."""
+    tid = wp.tid()
+    slot = slots[tid // table_size]
+    index = slot * table_size + tid % table_size
+    key = old_keys[index]
+    count = old_observations[index]
+    if key == EMPTY or count == 0:
+        return
+    ijk = unpack_key(key)
+    # (n - (n & 1)) / 2 is floor(n / 2) for negative n too.
+    target = claim_entry(
+        keys, occupied, overflow, slot, table_size, max_voxels, table_size,
+        (ijk[0] - (ijk[0] & 1)) // 2, (ijk[1] - (ijk[1] & 1)) // 2, (ijk[2] - (ijk[2] & 1)) // 2,
+    )
+    if target < 0:
+        return
+    wp.atomic_add(observations, target, count)
+    wp.atomic_add(sums, target, old_sums[index])
+    wp.atomic_max(frames, target, old_frames[index])
+    created[target] = epoch
+
+
+@wp.kernel
+def accepted_bounds(
+    slots: wp.array(dtype=wp.int32),
+    table_size: int,
+    min_frames: int,
+    min_neighbours: int,
+    keys: wp.array(dtype=wp.int64),
+    observations: wp.array(dtype=wp.int32),
+    frames: wp.array(dtype=wp.int32),
+    neighbours: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=wp.vec3d),
+    object_rotation: wp.array(dtype=wp.mat33d),
+    object_translation: wp.array(dtype=wp.vec3d),
+    lower: wp.array(dtype=wp.vec3d),
+    upper: wp.array(dtype=wp.vec3d),
+    accepted_count: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    slot = slots[tid // table_size]
+    index = slot * table_size + tid % table_size
+    count = observations[index]
+    if keys[index] == EMPTY or count == 0:
+        return
+    if frames[index] < min_frames or neighbours[index] < min_neighbours:
+        return
+    point = sums[index] / wp.float64(count)
+    local = object_rotation[slot] * point + object_translation[slot]
+    wp.atomic_min(lower, slot, local)
+    wp.atomic_max(upper, slot, local)
+    wp.atomic_add(accepted_count, slot, 1)
+
+
+_TABLE_FIELDS = {
+    "keys": wp.int64,
+    "observations": wp.int32,
+    "frames": wp.int32,
+    "sums": wp.vec3d,
+    "pending": wp.int32,
+    "pending_sums": wp.vec3d,
+    "neighbours": wp.int32,
+    "created": wp.int32,
+}
+_SLOT_FIELDS = {
+    "voxel_size": wp.float64,
+    "occupied": wp.int32,
+    "overflow": wp.int32,
+    "active": wp.int32,
+    "object_rotation": wp.mat33d,
+    "object_translation": wp.vec3d,
+    "lower": wp.vec3d,
+    "upper": wp.vec3d,
+    "accepted_count": wp.int32,
+}
+
+
+class ObjectClouds:
+    """Voxel clouds and boxes of all objects of a sequence; `integrate` once per frame."""
+
+    def __init__(self, config: ObjectCloudConfig = ObjectCloudConfig(), device: str = "cpu",
+                 initial_objects: int = 8):
+        self.config = config
+        self.device = wp.get_device(device)
+        self.table_size = 1 << int(np.ceil(np.log2(2 * config.max_voxels)))
+        self._max_probes = min(self.table_size, MAX_PROBES)
+        wp.load_module(module=__name__, device=self.device)
+        self._slot_capacity = 0
+        self._instance_ids: list[int] = []
+        self._slot_of_id_host = np.full(MAX_INSTANCE_ID + 1, -1, np.int32)
+        self.slot_of_id = wp.array(self._slot_of_id_host, dtype=wp.int32, device=self.device)
+        self._lower = np.zeros((0, 3))
+        self._upper = np.zeros((0, 3))
+        self._has_box = np.zeros(0, bool)
+        self._voxel_size = np.zeros(0)
+        self._rotation = np.zeros((0, 3, 3))
+        self._translation = np.zeros((0, 3))
+        self._scratch = None
+        self._depth = None
+        self._instance = None
+        self._out_of_range = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self._frame = 0
+        self._epoch = 0
+        self._grow_slots(max(1, initial_objects))
+
+    # ---------------------------------------------------------------- storage
+    def _grow_slots(self, needed: int) -> None:
+        capacity = max(needed, 2 * self._slot_capacity)
+        old = self._slot_capacity
+        for name, dtype in _TABLE_FIELDS.items():
+            size = capacity * self.table_size
+            if name == "keys":
+                array = wp.full(size, -1, dtype=wp.int64, device=self.device)
+            else:
+                array = wp.zeros(size, dtype=dtype, device=self.device)
+            if old:
+                wp.copy(array, getattr(self, name), count=old * self.table_size)
+            setattr(self, name, array)
+        for name, dtype in _SLOT_FIELDS.items():
+            array = wp.zeros(capacity, dtype=dtype, device=self.device)
+            if old:
+                wp.copy(array, getattr(self, name), count=old)
+            setattr(self, name, array)
+        self._scratch = None
+        self._slot_capacity = capacity
+
+    def _add_object(self, instance_id: int) -> None:
+        slot = len(self._instance_ids)
+        if slot >= self._slot_capacity:
+            self._grow_slots(slot + 1)
+        self._instance_ids.append(instance_id)
+        self._slot_of_id_host[instance_id] = slot
+        self._lower = np.vstack([self._lower, np.full((1, 3), np.nan)])
+        self._upper = np.vstack([self._upper, np.full((1, 3), np.nan)])
+        self._has_box = np.append(self._has_box, False)
+        self._voxel_size = np.append(self._voxel_size, self.config.voxel_size)
+        self._rotation = np.concatenate([self._rotation, np.eye(3)[None]])
+        self._translation = np.vstack([self._translation, np.zeros((1, 3))])
+        self._upload_slot(slot)
+
+    def _upload_slot(self, slot: int) -> None:
+        self.voxel_size[slot: slot + 1].assign(self._voxel_size[slot: slot + 1])
+        self.object_rotation[slot: slot + 1].assign(self._rotation[slot: slot + 1])
+        self.object_translation[slot: slot + 1].assign(self._translation[slot: slot + 1])
+
+    def _frame_arrays(self, depth: np.ndarray, instance: np.ndarray):
+        if self._depth is None or self._depth.shape != depth.shape:
+            self._depth = wp.array(depth, dtype=wp.float32, device=self.device)
+            self._instance = wp.array(instance, dtype=wp.int32, device=self.device)
+        else:
+            self._depth.assign(depth)
+            self._instance.assign(instance)
+        return self._depth, self._instance
+
+    def _slot_list(self, slots) -> wp.array:
+        return wp.array(np.asarray(slots, dtype=np.int32), dtype=wp.int32, device=self.device)
+
+    # ---------------------------------------------------------------- per frame
+    def integrate(self, depth, instance, intrinsics, T_wc) -> GrowthReport:
+        """Add one frame (depth metres [H, W], instance ids [H, W], intrinsics, camera-to-world T_wc)."""
+        depth = as_depth(depth)
+        instance = as_label_image(instance, depth.shape, "instance")
+        camera = as_intrinsics(intrinsics)
+        pose = as_pose(T_wc)
+        # The host needs the ids present to assign slots before the insertion launch, and the image
+        # is on the host already: counting here costs ~1 ms and saves a device round trip.
+        histogram = np.bincount(instance.reshape(-1), minlength=1)
+        present = np.flatnonzero(histogram)
+        pixel_counts = {int(i): int(histogram[i]) for i in present if i != 0}
+        counted = np.array(
+            sorted(i for i, n in pixel_counts.items() if n >= self.config.min_mask_pixels), dtype=np.int64
+        )
+        new_ids = [int(i) for i in counted if self._slot_of_id_host[i] < 0]
+        for instance_id in new_ids:
+            self._add_object(instance_id)
+        if new_ids:
+            self.slot_of_id.assign(self._slot_of_id_host)
+        report = GrowthReport(self._frame, pixel_counts, counted, np.zeros(0, np.int64),
+                              np.zeros(0, np.int64), np.zeros(0, np.int64))
+        self._frame += 1
+        if len(counted) == 0:
+            return report
+
+        slots = self._slot_of_id_host[counted]
+        active = np.zeros(self._slot_capacity, np.int32)
+        active[slots] = 1
+        depth_array, instance_array = self._frame_arrays(depth, instance)
+        rotation, translation = pose_arguments(pose)
+        coarsened = np.zeros(self._slot_capacity, bool)
+        self._out_of_range.zero_()
+        for attempt in range(self.config.max_coarsenings + 2):
+            self.active.assign(active)
+            wp.launch(
+                insert_pixels, dim=depth.shape, device=self.device,
+                inputs=[depth_array, instance_array, self.slot_of_id, self.active, self.voxel_size,
+                        intrinsics_argument(camera), rotation, translation, self.table_size,
+                        self.config.max_voxels, self._max_probes, self.keys, self.occupied, self.overflow,
+                        self.pending, self.pending_sums, self._out_of_range],
+            )
+            if self._out_of_range.numpy()[0]:
+                raise ValueError(
+                    f"frame {self._frame - 1}: points lie beyond {KEY_OFFSET - 2} voxels from the origin "
+                    "(check depth units and T_wc translation)"
+                )
+            overflowed = np.flatnonzero((self.overflow.numpy() != 0) & (active != 0))
+            if len(overflowed) == 0:
+                break
+            if attempt > self.config.max_coarsenings:
+                ids = [self._instance_ids[s] for s in overflowed]
+                raise RuntimeError(f"objects {ids}: cloud exceeds max_voxels after "
+                                   f"{self.config.max_coarsenings} coarsenings")
+            self._coarsen(overflowed)
+            coarsened[overflowed] = True
+            active = np.zeros(self._slot_capacity, np.int32)
+            active[overflowed] = 1
+
+        slot_list = self._slot_list(slots)
+        self._epoch += 1
+        dim = len(slots) * self.table_size
+        wp.launch(commit_pending, dim=dim, device=self.device,
+                  inputs=[slot_list, self.table_size, self._epoch, self.pending, self.pending_sums,
+                          self.observations, self.frames, self.sums, self.created])
+        wp.launch(count_new_neighbours, dim=dim, device=self.device,
+                  inputs=[slot_list, self.table_size, self._epoch, self.keys, self.created, self.neighbours])
+        grew = self._update_boxes(slots)
+        report.grew = np.array([self._instance_ids[s] for s in slots[grew[0]]], np.int64)
+        report.new_boxes = np.array([self._instance_ids[s] for s in slots[grew[1]]], np.int64)
+        report.coarsened = np.array([self._instance_ids[s] for s in np.flatnonzero(coarsened)], np.int64)
+        return report
+
+    def _coarsen(self, slots: np.ndarray) -> None:
+        if self._scratch is None:
+            self._scratch = {name: wp.empty_like(getattr(self, name))
+                             for name in ("keys", "observations", "frames", "sums")}
+        for name, array in self._scratch.items():
+            wp.copy(array, getattr(self, name))
+        slot_list = self._slot_list(slots)
+        dim = len(slots) * self.table_size
+        wp.launch(clear_slots, dim=dim, device=self.device,
+                  inputs=[slot_list, self.table_size, self.keys, self.observations, self.frames, self.sums,
+                          self.pending, self.pending_sums, self.neighbours, self.created, self.occupied,
+                          self.overflow, self.voxel_size])
+        self._epoch += 1
+        wp.launch(reinsert_coarser, dim=dim, device=self.device,
+                  inputs=[slot_list, self.table_size, self.config.max_voxels, self._epoch,
+                          self._scratch["keys"], self._scratch["observations"], self._scratch["frames"],
+                          self._scratch["sums"], self.keys, self.occupied, self.overflow, self.observations,
+                          self.frames, self.sums, self.created])
+        wp.launch(count_new_neighbours, dim=dim, device=self.device,
+                  inputs=[slot_list, self.table_size, self._epoch, self.keys, self.created, self.neighbours])
+        self._voxel_size[slots] *= 2.0
+
+    def _accepted_bounds(self, slots: np.ndarray):
+        self.lower.fill_(wp.vec3d(np.inf, np.inf, np.inf))
+        self.upper.fill_(wp.vec3d(-np.inf, -np.inf, -np.inf))
+        self.accepted_count.zero_()
+        wp.launch(accepted_bounds, dim=len(slots) * self.table_size, device=self.device,
+                  inputs=[self._slot_list(slots), self.table_size, self.config.min_frames,
+                          self.config.min_neighbours, self.keys, self.observations, self.frames,
+                          self.neighbours, self.sums, self.object_rotation, self.object_translation,
+                          self.lower, self.upper, self.accepted_count])
+        return self.lower.numpy()[slots], self.upper.numpy()[slots], self.accepted_count.numpy()[slots] > 0
+
+    def _update_boxes(self, slots: np.ndarray):
+        points_lower, points_upper, has_points = self._accepted_bounds(slots)
+        had_box = self._has_box[slots].copy()
+        lower, upper, grew = grow_boxes(
+            self._lower[slots], self._upper[slots], had_box, points_lower, points_upper, has_points,
+            0.5 * self._voxel_size[slots], self.config.box_margin,
+        )
+        self._lower[slots], self._upper[slots] = lower, upper
+        self._has_box[slots] |= grew
+        return grew, grew & ~had_box
+
+    # ---------------------------------------------------------------- queries
+    @property
+    def instance_ids(self) -> np.ndarray:
+        """[K] int64 instance ids in slot order."""
+        return np.array(self._instance_ids, dtype=np.int64)
+
+    def _slot(self, instance_id: int) -> int:
+        slot = self._slot_of_id_host[int(instance_id)] if 0 < int(instance_id) <= MAX_INSTANCE_ID else -1
+        if slot < 0:
+            raise KeyError(f"instance id {instance_id} has no cloud (it never had >= "
+                           f"{self.config.min_mask_pixels} mask pixels in a frame)")
+        return int(slot)
+
+    def set_object_frame(self, instance_id: int, rotation, translation) -> None:
+        """Use x_obj = rotation @ x_world + translation for this object's box (library objects).
+
+        The box is rebuilt from the accepted voxels in the new frame (with the growth margin).
+        """
+        slot = self._slot(instance_id)
+        self._rotation[slot], self._translation[slot] = check_object_frame(rotation, translation)
+        self._upload_slot(slot)
+        self._has_box[slot] = False
+        self._lower[slot] = self._upper[slot] = np.nan
+        self._update_boxes(np.array([slot]))
+
+    def voxel_size_of(self, instance_id: int) -> float:
+        return float(self._voxel_size[self._slot(instance_id)])
+
+    def cloud(self, instance_id: int) -> VoxelCloud:
+        """The object's voxel cloud (voxel means in world coordinates), copied to the host."""
+        slot = self._slot(instance_id)
+        part = slice(slot * self.table_size, (slot + 1) * self.table_size)
+        keys = self.keys[part].numpy()
+        observations = self.observations[part].numpy().astype(np.int64)
+        used = (keys != -1) & (observations > 0)
+        keys, observations = keys[used], observations[used]
+        frames = self.frames[part].numpy()[used].astype(np.int64)
+        neighbours = self.neighbours[part].numpy()[used].astype(np.int64)
+        points = self.sums[part].numpy()[used] / observations[:, None]
+        mask = (1 << KEY_BITS) - 1
+        ijk = np.stack([(keys >> (KEY_BITS * axis)) & mask for axis in range(3)], axis=1) - KEY_OFFSET
+        accepted = (frames >= self.config.min_frames) & (neighbours >= self.config.min_neighbours)
+        return sort_cloud(VoxelCloud(float(self._voxel_size[slot]), ijk.astype(np.int64), points,
+                                     observations, frames, neighbours, accepted))
+
+    def boxes(self) -> ObjectBoxes:
+        """All boxes in slot order (object frame; NaN where an object has no box yet)."""
+        return ObjectBoxes(self.instance_ids, self._lower.copy(), self._upper.copy(), self._has_box.copy(),
+                           self._rotation.copy(), self._translation.copy())

@@ -1,0 +1,217 @@
+"""Hand-held-like camera paths: an orbit, or a random smooth walk that looks at objects.
+
+Both are C2-smooth (uniform cubic B-splines through random control points), then shaken by a little
+low-pass "hand" jitter in position and rotation. Poses are OpenCV camera-to-world (x right, y down,
+z forward).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from scenes.layout import Box
+
+KINDS = ("orbit", "walk")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajectoryConfig:
+    kind: str = "walk"
+    """'orbit' (circle around the objects) or 'walk' (random smooth walk through the room)."""
+    speed: float = 0.3
+    """Mean camera speed of the walk, metres per second."""
+    height_range: tuple[float, float] = (1.05, 1.6)
+    """Camera heights above the floor, metres."""
+    orbit_revolutions: float = 1.0
+    """Turns around the objects over the whole orbit sequence."""
+    orbit_radius: float | None = None
+    """Orbit radius, metres; None picks one from the object spread and the room size."""
+    look_interval: float = 2.0
+    """Seconds between the walk's successive look-at targets (objects)."""
+    jitter_rotation_deg: float = 0.25
+    """Standard deviation of the hand jitter rotation about each camera axis, degrees."""
+    jitter_position: float = 0.003
+    """Standard deviation of the hand jitter translation per axis, metres."""
+    jitter_hz: float = 2.0
+    """Typical frequency of the hand jitter, Hz."""
+    clearance: float = 0.3
+    """Minimum distance kept from walls and from objects taller than the camera path, metres."""
+
+
+def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """OpenCV camera-to-world pose at `position` looking at `target` with no roll (world z up)."""
+    forward = target - position
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-6:  # looking straight down/up: any right vector will do
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, forward, position
+    return T
+
+
+def bspline(control: np.ndarray, count: int) -> np.ndarray:
+    """`count` points of the uniform cubic B-spline of `control` [K, D] (K >= 4), evenly in parameter."""
+    return bspline_at(control, np.linspace(0.0, len(control) - 3, count))
+
+
+def bspline_at(control: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Uniform cubic B-spline of `control` [K, D] at parameters `s` in [0, K - 3]."""
+    s = np.clip(np.asarray(s, dtype=np.float64), 0.0, len(control) - 3 - 1e-9)
+    i = np.floor(s).astype(int)
+    t = (s - i)[:, None]
+    b0 = (1 - t) ** 3 / 6
+    b1 = (3 * t ** 3 - 6 * t ** 2 + 4) / 6
+    b2 = (-3 * t ** 3 + 3 * t ** 2 + 3 * t + 1) / 6
+    b3 = t ** 3 / 6
+    return b0 * control[i] + b1 * control[i + 1] + b2 * control[i + 2] + b3 * control[i + 3]
+
+
+def smooth_noise(rng: np.random.Generator, count: int, dims: int, fps: float, hz: float) -> np.ndarray:
+    """Unit-variance noise [count, dims] low-passed to about `hz` (Gaussian kernel)."""
+    sigma = max(fps / (2 * math.pi * hz), 0.5)
+    half = int(math.ceil(4 * sigma))
+    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    kernel /= np.sqrt((kernel ** 2).sum())
+    white = rng.standard_normal((count + 2 * half, dims))
+    return np.stack([np.convolve(white[:, d], kernel, mode="valid") for d in range(dims)], axis=1)
+
+
+def rotation_vector_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    angle = np.linalg.norm(rotvec)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = rotvec / angle
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneExtent:
+    """What a camera path needs to know about a scene."""
+
+    room_size: tuple[float, float]
+    """Room interior x, y extent, metres (centred at the origin)."""
+    boxes: tuple[Box, ...]
+    """Object boxes (world), for keeping the camera out of objects."""
+    targets: np.ndarray
+    """[M, 3] points worth looking at (object centres), world."""
+
+
+def make_trajectory(extent: SceneExtent, frames: int, fps: float, config: TrajectoryConfig,
+                    rng: np.random.Generator) -> np.ndarray:
+    """[frames, 4, 4] OpenCV camera-to-world poses."""
+    if config.kind not in KINDS:
+        raise ValueError(f"unknown trajectory kind {config.kind!r} (use one of {', '.join(KINDS)})")
+    if frames < 1 or fps <= 0:
+        raise ValueError(f"need frames >= 1 and fps > 0, got frames={frames}, fps={fps}")
+    last_problem = ""
+    for _ in range(50):
+        if config.kind == "orbit":
+            positions, targets = _orbit(extent, frames, fps, config, rng)
+        else:
+            positions, targets = _walk(extent, frames, fps, config, rng)
+        positions = positions + config.jitter_position * smooth_noise(rng, frames, 3, fps, config.jitter_hz)
+        problem = _collision(extent, positions, config.clearance / 2)
+        if problem is None:
+            break
+        last_problem = problem
+    else:
+        raise RuntimeError(f"no collision-free {config.kind} camera path found: {last_problem}")
+    jitter = np.radians(config.jitter_rotation_deg) * smooth_noise(rng, frames, 3, fps, config.jitter_hz)
+    poses = np.empty((frames, 4, 4))
+    for i in range(frames):
+        T = look_at(positions[i], targets[i])
+        T[:3, :3] = T[:3, :3] @ rotation_vector_to_matrix(jitter[i])
+        poses[i] = T
+    return poses
+
+
+def _focus(extent: SceneExtent) -> tuple[np.ndarray, float]:
+    centre = extent.targets.mean(axis=0)
+    spread = float(np.max(np.linalg.norm(extent.targets[:, :2] - centre[:2], axis=1))) if len(extent.targets) else 0.0
+    return centre, spread
+
+
+def _orbit(extent, frames, fps, config, rng):
+    centre, spread = _focus(extent)
+    limit = min(extent.room_size) / 2 - config.clearance
+    radius = config.orbit_radius or min(max(spread + 1.0, 1.2), limit)
+    radius = min(radius, limit + config.clearance / 2)
+    start = rng.uniform(0, 2 * math.pi)
+    angles = start + np.linspace(0.0, 2 * math.pi * config.orbit_revolutions, frames, endpoint=False)
+    h0, h1 = config.height_range
+    height = (h0 + h1) / 2 + (h1 - h0) / 2 * np.sin(2 * angles + rng.uniform(0, 2 * math.pi))
+    positions = np.stack([centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles), height], axis=1)
+    wander = 0.05 * smooth_noise(rng, frames, 3, fps, 0.3)
+    targets = np.broadcast_to(centre, (frames, 3)) + wander
+    return positions, targets
+
+
+def _walk(extent, frames, fps, config, rng):
+    control_dt = 1.0
+    times = np.arange(frames) / fps
+    count = int(math.floor(times[-1] / control_dt)) + 4
+    half = np.array(extent.room_size) / 2 - config.clearance
+    centre, _ = _focus(extent)
+    h0, h1 = config.height_range
+    position = np.array([*rng.uniform(-half, half), rng.uniform(h0, h1)])
+    for _ in range(200):
+        if _point_free(extent, position, config.clearance):
+            break
+        position = np.array([*rng.uniform(-half, half), rng.uniform(h0, h1)])
+    heading = math.atan2(centre[1] - position[1], centre[0] - position[0]) + math.pi / 2 * rng.choice([-1, 1])
+    control = [position]
+    for _ in range(count - 1):
+        for attempt in range(60):
+            turn = rng.normal(0.0, math.radians(35.0 + 5.0 * attempt))
+            step = config.speed * control_dt * rng.uniform(0.6, 1.4)
+            candidate_heading = heading + turn
+            candidate = control[-1] + [step * math.cos(candidate_heading), step * math.sin(candidate_heading), 0.0]
+            candidate[2] = np.clip(control[-1][2] + rng.normal(0.0, 0.1), h0, h1)
+            if np.all(np.abs(candidate[:2]) <= half) and _point_free(extent, candidate, config.clearance):
+                heading = candidate_heading
+                control.append(candidate)
+                break
+        else:
+            control.append(control[-1].copy())
+    positions = bspline_at(np.array(control), times / control_dt)
+
+    look_count = int(math.floor(times[-1] / config.look_interval)) + 4
+    look_times = np.arange(look_count) * config.look_interval
+    look_points = []
+    for here in bspline_at(np.array(control), look_times / control_dt):
+        distance = np.linalg.norm(extent.targets - here, axis=1)
+        weights = np.exp(-0.5 * ((distance - 1.2) / 0.8) ** 2) + 1e-6
+        pick = rng.choice(len(extent.targets), p=weights / weights.sum())
+        look_points.append(extent.targets[pick])
+    targets = bspline_at(np.array(look_points), times / config.look_interval)
+    too_close = np.linalg.norm(targets - positions, axis=1) < 0.2
+    targets[too_close] = positions[too_close] + [0.0, 0.0, -1.0]
+    return positions, targets
+
+
+def _point_free(extent: SceneExtent, point: np.ndarray, clearance: float) -> bool:
+    for box in extent.boxes:
+        if point[2] > box.z_range[1] + clearance:
+            continue
+        local = (point[:2] - box.centre) @ np.array([[math.cos(box.yaw), -math.sin(box.yaw)],
+                                                     [math.sin(box.yaw), math.cos(box.yaw)]])
+        if np.all(np.abs(local) <= box.half + clearance):
+            return False
+    return True
+
+
+def _collision(extent: SceneExtent, positions: np.ndarray, clearance: float) -> str | None:
+    half = np.array(extent.room_size) / 2 - clearance
+    outside = np.any(np.abs(positions[:, :2]) > half, axis=1)
+    if outside.any():
+        return f"frame {int(np.argmax(outside))} leaves the room"
+    for i in range(0, len(positions), max(1, len(positions) // 200)):
+        if not _point_free(extent, positions[i], clearance):
+            return f"frame {i} is inside an object"
+    return None

@@ -1,0 +1,200 @@
+"""Grid resampling: identity, translation/scale fields, rotations vs reference, seeded fresh values."""
+import numpy as np
+import pytest
+import taichi as ti
+
+from kernels.reference.init import GRID_INIT_BOUND, fresh_grid_values
+from kernels.reference.resample import (GRID_CHANNELS, MOMENT_CHANNELS, encode_grid, level_vertex_indices,
+                                        resample_level, resample_object, trilinear_sample_level)
+from kernels.spec import ModelSpec
+from kernels.taichi import runtime
+
+runtime.init("cpu")
+
+from kernels.taichi.params import ObjectModels  # noqa: E402
+from kernels.taichi.resample import build_resample, resample_grids  # noqa: E402
+
+SPEC = ModelSpec()
+CHANNELS = GRID_CHANNELS + MOMENT_CHANNELS
+
+
+def box_transform(lo, hi, rotation=np.eye(3)) -> np.ndarray:
+    """world->cube map of a box with corner `lo` and extent hi - lo, axes rotated by `rotation` (world from box)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    a = np.diag(1.0 / (hi - lo)) @ rotation.T
+    return np.hstack([a, -(a @ lo)[:, None]])
+
+
+def rotation_about(axis, angle) -> np.ndarray:
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def to_cube(world_to_cube, points):
+    return points @ world_to_cube[:, :3].T + world_to_cube[:, 3]
+
+
+def random_models(dtype, capacity, seed) -> ObjectModels:
+    models = ObjectModels(SPEC, dtype, capacity=capacity)
+    models.initialise(np.arange(capacity), seed=seed)
+    rng = np.random.default_rng(seed)
+    slots = np.arange(capacity)
+    # O(1) grids so interpolation errors are visible against the float tolerance.
+    for name in CHANNELS:
+        models.write_rows(name, slots, rng.uniform(0.1, 1.0, (capacity, SPEC.grid_size)))
+    return models
+
+
+@pytest.mark.parametrize("dtype", [ti.f32, ti.f64])
+def test_unchanged_box_reproduces_grids_bit_for_bit(dtype):
+    models = random_models(dtype, 2, seed=0)
+    transforms = np.stack([box_transform([0, 0, 0], [1, 2, 3]),
+                           box_transform([-1, 0, 2], [0.5, 0.7, 2.2], rotation_about([1, 2, 3], 0.7))])
+    models.set_transforms([0, 1], transforms)
+    before = models.state_dict()
+    resample_grids(models, [0, 1], transforms, seed=3)
+    after = models.state_dict()
+    for key in before:
+        np.testing.assert_array_equal(after[key], before[key], err_msg=key)
+
+
+@pytest.mark.parametrize("dtype, tolerance", [(ti.f32, 1e-5), (ti.f64, 1e-12)])
+def test_translation_and_scale_keep_the_field_on_the_overlap(dtype, tolerance):
+    """An affine field is exactly representable, so the resampled grid must reproduce it everywhere
+    the new cells lie inside the old box (checked at random points, not only at vertices)."""
+    models = ObjectModels(SPEC, dtype, capacity=1)
+    old_box, new_box = ([0.1, -0.2, 0.3], [0.5, 0.4, 0.6]), ([0.0, -0.3, 0.3], [0.7, 0.45, 0.8])
+    old = box_transform(*old_box)
+    models.set_transform(0, old)
+    rng = np.random.default_rng(1)
+    slope, intercept = rng.normal(size=(SPEC.grid_levels, 3)), rng.normal(size=SPEC.grid_levels)
+    grid = np.empty(SPEC.grid_size)
+    world_to_box = np.linalg.inv(np.vstack([old, [0, 0, 0, 1]]))
+    for level, (n, start) in enumerate(zip(SPEC.resolutions, SPEC.level_offsets)):
+        cube = level_vertex_indices(n) / (n - 1)
+        world = cube @ world_to_box[:3, :3].T + world_to_box[:3, 3]
+        grid[start:start + n**3] = world @ slope[level] + intercept[level]
+    models.write_rows("grid_shape", [0], grid[None])
+    new = box_transform(*new_box)
+    resample_grids(models, [0], new[None], seed=0)
+    resampled = models.numpy_params(0)["grid_shape"]
+    points = rng.uniform(old_box[0], old_box[1], (4000, 3))
+    # Keep points whose new cell (every level) has all 8 corners inside the old box.
+    new_cube = to_cube(new, points)
+    keep = np.ones(len(points), bool)
+    for n, start in zip(SPEC.resolutions, SPEC.level_offsets):
+        linear = old[:, :3] @ np.linalg.inv(new[:, :3])
+        _, inside = resample_level(np.zeros(n**3), n, linear, old[:, 3] - linear @ new[:, 3], None)
+        cell = np.minimum(np.floor(new_cube * (n - 1)).astype(int), n - 2)
+        for corner in range(8):
+            ix, iy, iz = (cell + [(corner >> 0) & 1, (corner >> 1) & 1, (corner >> 2) & 1]).T
+            keep &= inside[(iz * n + iy) * n + ix]
+    assert keep.sum() > 1000
+    old_field = encode_grid(grid, SPEC, to_cube(old, points[keep]))
+    new_field = encode_grid(resampled, SPEC, new_cube[keep])
+    np.testing.assert_allclose(old_field, points[keep] @ slope.T + intercept, atol=1e-12)
+    assert np.abs(new_field - old_field).max() <= tolerance * np.abs(old_field).max()
+
+
+@pytest.mark.parametrize("dtype, tolerance", [(ti.f64, 1e-12), (ti.f32, 1e-5)])
+def test_rotated_scaled_boxes_match_reference_in_one_batch(dtype, tolerance):
+    models = random_models(dtype, 4, seed=2)
+    old = np.stack([box_transform([0, 0, 0], [1, 1, 1]),
+                    box_transform([0.2, 0.1, 0.0], [0.9, 0.6, 0.4], rotation_about([0, 0, 1], 0.4)),
+                    box_transform([-1, -1, -1], [1, 1, 1], rotation_about([1, 1, 0], 1.1)),
+                    box_transform([0, 0, 0], [2, 2, 2])])
+    new = np.stack([box_transform([-0.1, 0.0, 0.05], [1.2, 0.9, 1.0], rotation_about([1, 0, 0], 0.3)),
+                    box_transform([0.1, 0.0, -0.1], [1.0, 0.7, 0.5], rotation_about([0, 0, 1], 0.4)),
+                    box_transform([-1.5, -1, -0.8], [1.2, 1.3, 1.1], rotation_about([0, 1, 1], -0.5)),
+                    box_transform([0, 0, 0], [2, 2, 2])])
+    models.set_transforms(np.arange(4), old)
+    before = {slot: models.get_object(slot) for slot in (0, 1, 2, 3)}
+    resample_grids(models, [2, 0, 1], new[[2, 0, 1]], seed=9)
+    for slot in (0, 1, 2):
+        reference = resample_object(before[slot], SPEC, old[slot], new[slot], fresh_grid_values(SPEC, 9, slot))
+        after = models.get_object(slot)
+        for name in CHANNELS:
+            scale = np.abs(reference[name]).max()
+            assert np.abs(after[name] - reference[name]).max() <= tolerance * scale, (slot, name)
+        np.testing.assert_allclose(after["world_to_cube"], new[slot], rtol=1e-7 if dtype == ti.f32 else 0)
+        for name in ("mlp_geometry", "mlp_color", "adam_m_mlp_color", "step"):
+            np.testing.assert_array_equal(after[name], before[slot][name])
+    for name, value in models.get_object(3).items():
+        np.testing.assert_array_equal(value, before[3][name])
+
+
+@pytest.mark.parametrize("dtype", [ti.f32, ti.f64])
+def test_outside_vertices_get_seeded_fresh_values(dtype):
+    old = box_transform([0, 0, 0], [1, 1, 1])
+    new = box_transform([-0.5, 0, 0], [1, 1.5, 1], rotation_about([0, 0, 1], 0.2))
+    runs = []
+    for seed in (4, 4, 5):
+        models = random_models(dtype, 2, seed=0)
+        models.set_transforms([0, 1], np.stack([old, old]))
+        resample_grids(models, [1], new[None], seed=seed)
+        runs.append(models.get_object(1))
+    n, start = SPEC.resolutions[0], SPEC.level_offsets[0]
+    linear = old[:, :3] @ np.linalg.inv(new[:, :3])
+    _, inside = resample_level(np.zeros(n**3), n, linear, old[:, 3] - linear @ new[:, 3], None)
+    assert 0.2 < (~inside).mean() < 0.8
+    fresh = fresh_grid_values(SPEC, 4, 1).astype(runs[0]["grid_shape"].dtype)
+    for row, name in enumerate(GRID_CHANNELS):
+        level = runs[0][name][start:start + n**3]
+        np.testing.assert_array_equal(level[~inside], fresh[row, start:start + n**3][~inside])
+        np.testing.assert_array_equal(runs[0][name], runs[1][name])
+        assert not np.array_equal(runs[0][name], runs[2][name])
+        assert np.abs(level[~inside]).max() <= GRID_INIT_BOUND
+        assert np.all(level[inside] >= 0.1 - 1e-6)  # interpolated from the O(1) old grid
+    for name in MOMENT_CHANNELS:
+        assert not runs[0][name][start:start + n**3][~inside].any()
+
+
+def test_reinitialise_and_reset_moments():
+    old = box_transform([0, 0, 0], [1, 1, 1])
+    models = random_models(ti.f64, 2, seed=6)
+    models.set_transforms([0, 1], np.stack([old, old]))
+    before = models.get_object(1)
+    resample_grids(models, [0], old[None], seed=8, reinitialise=True)
+    fresh = fresh_grid_values(SPEC, 8, 0)
+    values = models.get_object(0)
+    for row, name in enumerate(GRID_CHANNELS):
+        np.testing.assert_array_equal(values[name], fresh[row])
+    for name in MOMENT_CHANNELS:
+        assert not values[name].any()
+    resample_grids(models, [1], old[None], seed=8, carry_moments=False)
+    values = models.get_object(1)
+    for name in GRID_CHANNELS:
+        np.testing.assert_array_equal(values[name], before[name])
+    for name in MOMENT_CHANNELS:
+        assert not values[name].any()
+
+
+def test_trilinear_reference_interpolates_vertices_and_is_multilinear():
+    rng = np.random.default_rng(3)
+    n = 5
+    level = rng.normal(size=n**3)
+    vertices = level_vertex_indices(n)
+    np.testing.assert_allclose(trilinear_sample_level(level, n, vertices / (n - 1)), level, atol=1e-14)
+    # Along x inside one cell the value is linear between the two vertices.
+    p = np.array([[0.3, 0.5, 0.75]]) / (n - 1) + np.array([[1, 2, 3]]) / (n - 1)
+    lo, hi = level[(3 * n + 2) * n + 1], level[(3 * n + 2) * n + 2]
+    q = p.copy()
+    q[0, 1], q[0, 2] = 2 / (n - 1), 3 / (n - 1)
+    assert trilinear_sample_level(level, n, q)[0] == pytest.approx(0.7 * lo + 0.3 * hi, rel=1e-12)
+
+
+def test_grow_reuses_the_resample_kernels_and_bad_input_is_named():
+    models = random_models(ti.f64, 1, seed=0)
+    models.set_transform(0, box_transform([0, 0, 0], [1, 1, 1]))
+    gather, resample = build_resample(SPEC, ti.f64)
+    resample_grids(models, [0], box_transform([0, 0, 0], [1.2, 1, 1])[None], seed=0)
+    counts = (len(gather._primal.compiled_kernels), len(resample._primal.compiled_kernels))
+    models.grow(3)
+    models.set_transforms([1, 2], np.stack([box_transform([0, 0, 0], [1, 1, 1])] * 2))
+    resample_grids(models, [2, 1], np.stack([box_transform([0, 0, 0], [1, 1, 2])] * 2), seed=0)
+    assert (len(gather._primal.compiled_kernels), len(resample._primal.compiled_kernels)) == counts
+    with pytest.raises(ValueError, match="new_world_to_cube"):
+        resample_grids(models, [0], np.zeros((1, 3, 4)), seed=0)
+    with pytest.raises(ValueError, match=r"shape \(2, 3, 4\)"):
+        resample_grids(models, [0, 1], np.zeros((1, 3, 4)), seed=0)

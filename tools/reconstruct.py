@@ -1,0 +1,70 @@
+#!/usr/bin/env python3
+"""Reconstruct a sequence object by object: `python tools/reconstruct.py DATASET --out RUN_DIR`.
+
+Writes RUN_DIR/config.json (resolved), meshes/obj_<id>.ply, scene.ply, timings.json, losses.jsonl
+and checkpoint.npz; see engine/run.py.
+"""
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dataset", help="sequence folder (priormap / vMAP Replica / ScanNet export layout)")
+    parser.add_argument("--out", required=True, help="run folder to write")
+    parser.add_argument("--method", choices=("ours", "tsdf"), default="ours",
+                        help="ours: neural object models; tsdf: one Open3D TSDF volume per object (5 mm voxels)")
+    parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu",
+                        help="cpu: Taichi x64 + Warp cpu; gpu: Taichi CUDA + Warp cuda:0 (error without CUDA)")
+    parser.add_argument("--frames", type=int, default=None, help="use only the first N frames (count)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random draw (integer)")
+    parser.add_argument("--config", default=None,
+                        help="JSON file with MapperConfig fields to override (partial; see engine/config.py)")
+    parser.add_argument("--preset", choices=("paper", "fast"), default="paper",
+                        help="paper: the paper's settings; fast: reduced rays/steps for a 2-core CPU demo")
+    parser.add_argument("--layout", choices=("auto", "priormap", "replica", "scannet"), default="auto",
+                        help="dataset layout (auto-detected by default)")
+    parser.add_argument("--intrinsics", default=None,
+                        help="intrinsics JSON (fx, fy, cx, cy in pixels; width, height) for Replica folders "
+                             "without scene.json")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.npz")
+    parser.add_argument("--checkpoint-every", type=int, default=None, help="frames between checkpoints (0 = never)")
+    parser.add_argument("--mesh-every", type=int, default=None, help="also extract meshes every N frames (0 = end only)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from engine.config import ConfigError, load_config
+    from engine.datasets import DatasetError
+    from engine.run import RunError, reconstruct
+    try:
+        overrides = {"seed": args.seed, "backend": args.backend}
+        config = load_config(args.config, preset=None if args.preset == "paper" else args.preset, **overrides)
+        if args.checkpoint_every is not None:
+            config.checkpoint.every_n_frames = args.checkpoint_every
+        if args.mesh_every is not None:
+            config.meshing.every_n_frames = args.mesh_every
+        intrinsics = args.intrinsics
+        result = reconstruct(args.dataset, args.out, config=config, method=args.method, frames=args.frames,
+                             resume=args.resume, layout=args.layout, intrinsics=intrinsics,
+                             progress=not args.no_progress)
+    except (ConfigError, DatasetError, RunError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    mean = result.timings["mean"]
+    print(f"reconstructed {result.frames} frames, {sum(m is not None for m in result.meshes.values())} object meshes, "
+          f"{mean.get('total_ms', 0):.1f} ms/frame")
+    for name in ("config.json", "meshes", "scene.ply", "timings.json", "losses.jsonl", "checkpoint.npz"):
+        path = result.out_dir / name
+        if path.exists():
+            print(f"  {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
