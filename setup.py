@@ -13,7 +13,7 @@ setup(
         "taichi==1.7.4",
         "warp-lang>=1.9,<2",
         "open3d>=0.18,<0.21",
-        "trimesh>=4.0,<5",
+        "trimesh>=4.0,<6",
         "mujoco>=3.2,<5",
         "imageio>=2.31,<3",
         "pillow>=10",

@@ -231,10 +231,12 @@ class Mapper:
             group.sampler(*self.store.arrays(), keyframe_slots, keyframe_boxes, np.array(ids, np.int32), slots,
                           models.world_to_cube, fx, fy, cx, cy, sigma, self.config.seed & 0xFFFFFFFF,
                           self.step_count & 0xFFFFFFFF, self.config.sampling.near_limit_m, *batch.arrays())
+            slots_device = ti.ndarray(ti.i32, slots.shape)
+            slots_device.from_numpy(slots)
             terms = group.kernels.train_step(
                 models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color, models.world_to_cube,
                 models.grad_grid_shape, models.grad_grid_color, models.grad_mlp_geometry, models.grad_mlp_color,
-                slots, *batch.arrays(), config=self.kernel_loss)
+                slots_device, *batch.arrays(), config=self.kernel_loss)
             active = np.zeros(models.capacity, np.int32)
             active[slots] = (keyframe_slots[:, 0] >= 0).astype(np.int32)
             adamw_step(models, active, self.adamw)

@@ -1,5 +1,6 @@
 """Coloured meshes from object models: occupancy on a lattice -> marching cubes -> colour MLP."""
 import numpy as np
+import taichi as ti
 import trimesh
 
 from engine.objects import cube_to_world
@@ -21,9 +22,12 @@ def _query(group, points: np.ndarray, slot: int, points_are_world: bool):
     rgb = np.empty((len(points), 3), np.float64)
     for start in range(0, len(points), QUERY_CHUNK):
         chunk = np.ascontiguousarray(points[start:start + QUERY_CHUNK], kernels.numpy_dtype)
-        index = np.full(len(chunk), slot, np.int32)
+        index = ti.ndarray(ti.i32, (len(chunk),))
+        index.fill(slot)
+        points_device = ti.ndarray(kernels.dtype, chunk.shape)
+        points_device.from_numpy(chunk)
         occ, col = kernels.query(models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color,
-                                 models.world_to_cube, chunk, index, points_are_world)
+                                 models.world_to_cube, points_device, index, points_are_world)
         occupancy[start:start + len(chunk)] = occ.to_numpy()[: len(chunk)]
         rgb[start:start + len(chunk)] = col.to_numpy()[: len(chunk)]
     return occupancy, rgb

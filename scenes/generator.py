@@ -17,6 +17,7 @@ Sequences seq0 .. seq<N-1> view the original arrangement along different traject
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import os
 from pathlib import Path
@@ -189,10 +190,11 @@ def _write_canonical(canonical_dir: Path, world_meshes: dict[int, trimesh.Trimes
 
 def scene_extent(spec: SceneSpec, objects: list[SceneObject]) -> SceneExtent:
     boxes = tuple(object_box(o.asset.mesh.bounds, o.T_world_object) for o in objects)
-    # look at what stands on something (tabletop objects); a scene of floor objects only: at everything
-    chosen = [b for o, b in zip(objects, boxes) if o.spec.on != "floor"] or list(boxes)
-    targets = np.array([[*b.centre, (b.z_range[0] + b.z_range[1]) / 2] for b in chosen])
-    return SceneExtent(room_size=spec.room.size, boxes=boxes, targets=targets)
+    centres = np.array([[*b.centre, (b.z_range[0] + b.z_range[1]) / 2] for b in boxes])
+    # circle around what stands on something (tabletop objects); a scene of floor objects only: everything
+    on_something = np.array([o.spec.on != "floor" for o in objects])
+    focus = centres[on_something] if on_something.any() else centres
+    return SceneExtent(room_size=spec.room.size, boxes=boxes, targets=centres, focus=focus)
 
 
 def format_pose_line(T: np.ndarray) -> str:
@@ -217,27 +219,55 @@ def _render_sequence(sequence_dir: Path, index: int, spec: SceneSpec, objects: l
         geom_to_class[geom + 1] = classes[name]
     instance_ids = np.array([o.instance_id for o in objects], np.uint16)
 
-    for i, T_wc in enumerate(poses):
-        rgb, depth, geom_ids = renderer.render(T_wc)
-        instance = geom_to_instance[geom_ids + 1]
-        semantic = geom_to_class[geom_ids + 1]
-        if config.noise.enabled:
-            rng = np.random.default_rng([config.seed, 2, index, i])
-            if config.noise.depth_enabled:
-                depth = apply_depth_noise(depth, K, config.noise, rng)
-            if config.noise.mask_enabled:
-                background_class = np.where(instance == 0, semantic, 0)
-                instance = apply_mask_noise(instance, config.noise, rng, instance_ids)
-                semantic = np.where(instance > 0, instance_class[instance], background_class).astype(np.uint16)
-        depth_mm = np.clip(np.round(depth.astype(np.float64) * DEPTH_SCALE), 0, 65535).astype(np.uint16)
-        files.write_png(sequence_dir / "rgb" / f"rgb_{i}.png", rgb)
-        files.write_png(sequence_dir / "depth" / f"depth_{i}.png", depth_mm)
-        files.write_png(sequence_dir / "semantic_instance" / f"semantic_instance_{i}.png", instance)
-        files.write_png(sequence_dir / "semantic_class" / f"semantic_class_{i}.png", semantic)
-        if bar is not None:
-            bar.update(1)
+    # PNG encoding (zlib releases the GIL) overlaps with rendering the next frame
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as writer:
+        pending: list[concurrent.futures.Future] = []
+        for i, T_wc in enumerate(poses):
+            rgb, depth, instance, semantic = _frame_images(renderer, T_wc, config, K, index, i, geom_to_instance,
+                                                           geom_to_class, instance_class, instance_ids)
+            pending.append(writer.submit(_write_frame, sequence_dir, i, rgb, depth, instance, semantic))
+            while len(pending) > 4:
+                pending.pop(0).result()
+            if bar is not None:
+                bar.update(1)
+        for future in pending:
+            future.result()
     files.write_text(sequence_dir / "traj_w_c.txt", "".join(format_pose_line(T) + "\n" for T in poses))
+    _write_manifest(sequence_dir, spec, objects, config, classes, instance_class, K, mesh_dir, moved, preset_label,
+                    variant)
 
+
+def _frame_images(renderer, T_wc, config, K, index, i, geom_to_instance, geom_to_class, instance_class, instance_ids):
+    """(rgb, depth uint16 mm, instance, class) of one frame, with the configured sensor noise."""
+    rgb, depth, geom_ids = renderer.render(T_wc)
+    instance = geom_to_instance[geom_ids + 1]
+    semantic = geom_to_class[geom_ids + 1]
+    if config.noise.enabled:
+        rng = np.random.default_rng([config.seed, 2, index, i])
+        if config.noise.depth_enabled:
+            depth = apply_depth_noise(depth, K, config.noise, rng)
+        if config.noise.mask_enabled:
+            background_class = np.where(instance == 0, semantic, 0)
+            instance = apply_mask_noise(instance, config.noise, rng, instance_ids)
+            semantic = np.where(instance > 0, instance_class[instance], background_class).astype(np.uint16)
+    depth_mm = depth_to_png(depth)
+    return rgb, depth_mm, instance, semantic
+
+
+def depth_to_png(depth: np.ndarray) -> np.ndarray:
+    """Metres (0 = invalid) -> uint16 millimetres, rounded; beyond 65.535 m saturates."""
+    return np.clip(np.round(depth.astype(np.float64) * DEPTH_SCALE), 0, 65535).astype(np.uint16)
+
+
+def _write_frame(sequence_dir: Path, i: int, rgb, depth_mm, instance, semantic) -> None:
+    files.write_png(sequence_dir / "rgb" / f"rgb_{i}.png", rgb)
+    files.write_png(sequence_dir / "depth" / f"depth_{i}.png", depth_mm)
+    files.write_png(sequence_dir / "semantic_instance" / f"semantic_instance_{i}.png", instance)
+    files.write_png(sequence_dir / "semantic_class" / f"semantic_class_{i}.png", semantic)
+
+
+def _write_manifest(sequence_dir, spec, objects, config, classes, instance_class, K, mesh_dir, moved, preset_label,
+                    variant) -> None:
     rel = os.path.relpath(mesh_dir, sequence_dir)
     canonical_rel = os.path.relpath(sequence_dir.parent / "meshes" / "canonical", sequence_dir)
     background_classes = sorted({0, classes["floor"], classes["wall"]})

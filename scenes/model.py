@@ -82,7 +82,7 @@ def build_model(spec: SceneSpec, objects: list[SceneObject], room_textures: dict
     s.visual.global_.offwidth = max(width, 64)
     s.visual.global_.offheight = max(height, 64)
     s.visual.quality.offsamples = 0  # multisampling would blend segmentation id colours at edges
-    s.visual.quality.shadowsize = 2048
+    s.visual.quality.shadowsize = 1024
     extent = float(np.linalg.norm([*spec.room.size, spec.room.wall_height]))
     s.stat.extent = extent
     s.stat.center = [0.0, 0.0, spec.room.wall_height / 2]
@@ -99,15 +99,17 @@ def build_model(spec: SceneSpec, objects: list[SceneObject], room_textures: dict
     for name, cls, centre, R, half in room_planes(spec):
         s.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[half[0], half[1], 0.05],
                              pos=centre, quat=_quat_from_matrix(R), material=f"mat_{cls}",
-                             contype=1 if cls == "floor" else 0, conaffinity=1 if cls == "floor" else 0)
+                             contype=1 if cls == "floor" else 0, conaffinity=1 if cls == "floor" else 0,
+                             castshadow=False)  # no ceiling: walls would shade the room like a courtyard
 
     sx, sy = spec.room.size
     h = spec.room.wall_height
     s.worldbody.add_light(name="ceiling", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
                           pos=[0.3 * sx, -0.2 * sy, h], dir=[-0.3, 0.25, -1.0], diffuse=[0.5, 0.5, 0.47],
-                          specular=[0.1, 0.1, 0.1], ambient=[0.42, 0.42, 0.44], castshadow=config.shadows)
+                          specular=[0.1, 0.1, 0.1], ambient=[0.0, 0.0, 0.0], castshadow=config.shadows)
+    # ambient sits on the unshadowed light: MuJoCo's shadow test also removes the shadowing light's ambient
     s.worldbody.add_light(name="fill", type=mujoco.mjtLightType.mjLIGHT_POINT, pos=[-0.3 * sx, 0.3 * sy, 0.9 * h],
-                          dir=[0, 0, -1], diffuse=[0.3, 0.29, 0.27], specular=[0.0, 0.0, 0.0],
+                          dir=[0, 0, -1], diffuse=[0.3, 0.29, 0.27], specular=[0.0, 0.0, 0.0], ambient=[0.42, 0.42, 0.44],
                           attenuation=[1.0, 0.0, 0.0], castshadow=False)
     s.worldbody.add_camera(name="render", fovy=config.fovy_deg)
 

@@ -38,6 +38,9 @@ class TrajectoryConfig:
     """Typical frequency of the hand jitter, Hz."""
     clearance: float = 0.3
     """Minimum distance kept from walls and from objects taller than the camera path, metres."""
+    max_turn_rate: float = 90.0
+    """Fastest turn of the viewing direction, degrees per second (a target passing close by is followed
+    no faster than a person would turn)."""
 
 
 def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -99,7 +102,9 @@ class SceneExtent:
     boxes: tuple[Box, ...]
     """Object boxes (world), for keeping the camera out of objects."""
     targets: np.ndarray
-    """[M, 3] points worth looking at (object centres), world."""
+    """[M, 3] points the walk looks at in turn (every object's centre), world."""
+    focus: np.ndarray
+    """[F, 3] the objects the paths circle around (tabletop objects, or all when there are none), world."""
 
 
 def make_trajectory(extent: SceneExtent, frames: int, fps: float, config: TrajectoryConfig,
@@ -123,17 +128,38 @@ def make_trajectory(extent: SceneExtent, frames: int, fps: float, config: Trajec
     else:
         raise RuntimeError(f"no collision-free {config.kind} camera path found: {last_problem}")
     jitter = np.radians(config.jitter_rotation_deg) * smooth_noise(rng, frames, 3, fps, config.jitter_hz)
+    forward = rate_limited_directions(targets - positions, math.radians(config.max_turn_rate) / fps)
     poses = np.empty((frames, 4, 4))
     for i in range(frames):
-        T = look_at(positions[i], targets[i])
+        T = look_at(positions[i], positions[i] + forward[i])
         T[:3, :3] = T[:3, :3] @ rotation_vector_to_matrix(jitter[i])
         poses[i] = T
     return poses
 
 
+MAX_PITCH_DOWN_DEG = 65.0
+"""Steepest downward view; a hand-held camera rarely looks straight down (and a look-at frame spins there)."""
+MAX_PITCH_UP_DEG = 30.0
+
+
+def rate_limited_directions(directions: np.ndarray, max_step: float) -> np.ndarray:
+    """Unit viewing directions following `directions` in yaw and pitch, each turning at most `max_step`
+    radians per frame, pitch clamped to [-MAX_PITCH_DOWN_DEG, MAX_PITCH_UP_DEG]."""
+    yaw = np.arctan2(directions[:, 1], directions[:, 0])
+    pitch = np.clip(np.arctan2(directions[:, 2], np.linalg.norm(directions[:, :2], axis=1)),
+                    -math.radians(MAX_PITCH_DOWN_DEG), math.radians(MAX_PITCH_UP_DEG))
+    out_yaw, out_pitch = np.empty_like(yaw), np.empty_like(pitch)
+    out_yaw[0], out_pitch[0] = yaw[0], pitch[0]
+    for i in range(1, len(yaw)):
+        turn = (yaw[i] - out_yaw[i - 1] + math.pi) % (2 * math.pi) - math.pi
+        out_yaw[i] = out_yaw[i - 1] + np.clip(turn, -max_step, max_step)
+        out_pitch[i] = out_pitch[i - 1] + np.clip(pitch[i] - out_pitch[i - 1], -max_step, max_step)
+    return np.stack([np.cos(out_pitch) * np.cos(out_yaw), np.cos(out_pitch) * np.sin(out_yaw), np.sin(out_pitch)], axis=1)
+
+
 def _focus(extent: SceneExtent) -> tuple[np.ndarray, float]:
-    centre = extent.targets.mean(axis=0)
-    spread = float(np.max(np.linalg.norm(extent.targets[:, :2] - centre[:2], axis=1))) if len(extent.targets) else 0.0
+    centre = extent.focus.mean(axis=0)
+    spread = float(np.max(np.linalg.norm(extent.focus[:, :2] - centre[:2], axis=1)))
     return centre, spread
 
 
@@ -157,13 +183,28 @@ def _walk(extent, frames, fps, config, rng):
     times = np.arange(frames) / fps
     count = int(math.floor(times[-1] / control_dt)) + 4
     half = np.array(extent.room_size) / 2 - config.clearance
-    centre, _ = _focus(extent)
+    centre, spread = _focus(extent)
+    # stay in a ring around the objects: close enough that single objects fill the view and others
+    # leave it, far enough to see several at once
+    ring = (0.35 + 0.3 * spread, 0.9 + spread)
     h0, h1 = config.height_range
-    position = np.array([*rng.uniform(-half, half), rng.uniform(h0, h1)])
-    for _ in range(200):
-        if _point_free(extent, position, config.clearance):
+
+    def allowed(point: np.ndarray) -> bool:
+        distance = np.linalg.norm(point[:2] - centre[:2])
+        return bool(np.all(np.abs(point[:2]) <= half) and ring[0] <= distance <= ring[1]
+                    and _point_free(extent, point, config.clearance))
+
+    position = None
+    for _ in range(500):
+        angle, distance = rng.uniform(0, 2 * math.pi), rng.uniform(*ring)
+        candidate = np.array([centre[0] + distance * math.cos(angle), centre[1] + distance * math.sin(angle),
+                              rng.uniform(h0, h1)])
+        if allowed(candidate):
+            position = candidate
             break
-        position = np.array([*rng.uniform(-half, half), rng.uniform(h0, h1)])
+    if position is None:  # ring entirely blocked (tiny room): anywhere free
+        position = np.array([0.0, 0.0, h1])
+        allowed = lambda point: bool(np.all(np.abs(point[:2]) <= half) and _point_free(extent, point, config.clearance))  # noqa: E731
     heading = math.atan2(centre[1] - position[1], centre[0] - position[0]) + math.pi / 2 * rng.choice([-1, 1])
     control = [position]
     for _ in range(count - 1):
@@ -173,7 +214,7 @@ def _walk(extent, frames, fps, config, rng):
             candidate_heading = heading + turn
             candidate = control[-1] + [step * math.cos(candidate_heading), step * math.sin(candidate_heading), 0.0]
             candidate[2] = np.clip(control[-1][2] + rng.normal(0.0, 0.1), h0, h1)
-            if np.all(np.abs(candidate[:2]) <= half) and _point_free(extent, candidate, config.clearance):
+            if allowed(candidate):
                 heading = candidate_heading
                 control.append(candidate)
                 break
@@ -186,12 +227,11 @@ def _walk(extent, frames, fps, config, rng):
     look_points = []
     for here in bspline_at(np.array(control), look_times / control_dt):
         distance = np.linalg.norm(extent.targets - here, axis=1)
-        weights = np.exp(-0.5 * ((distance - 1.2) / 0.8) ** 2) + 1e-6
+        horizontal = np.linalg.norm(extent.targets[:, :2] - here[:2], axis=1)
+        weights = np.exp(-0.5 * ((distance - 0.9) / 0.6) ** 2) * (horizontal > 0.5) + 1e-9
         pick = rng.choice(len(extent.targets), p=weights / weights.sum())
         look_points.append(extent.targets[pick])
     targets = bspline_at(np.array(look_points), times / config.look_interval)
-    too_close = np.linalg.norm(targets - positions, axis=1) < 0.2
-    targets[too_close] = positions[too_close] + [0.0, 0.0, -1.0]
     return positions, targets
 
 

@@ -87,13 +87,13 @@ class TSDFObjectMapper:
     def __init__(self, config: TSDFConfig = TSDFConfig(), object_boxes: Mapping[int, Box] | None = None,
                  background_classes: Iterable[int] = ()):
         self.config = config
-        self.object_boxes = {int(k): (np.asarray(low, dtype=np.float64) - config.box_margin_m,
-                                      np.asarray(high, dtype=np.float64) + config.box_margin_m)
-                             for k, (low, high) in (object_boxes or {}).items()}
-        for k, (low, high) in self.object_boxes.items():
-            if low.shape != (3,) or high.shape != (3,) or not np.all(high > low):
-                raise ValueError(f"object box of instance {k} must be (min[3], max[3]) with max > min, "
+        self.object_boxes: dict[int, Box] = {}
+        for k, (low, high) in (object_boxes or {}).items():
+            low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+            if low.shape != (3,) or high.shape != (3,) or not np.all(high >= low):
+                raise ValueError(f"object box of instance {k} must be (min[3], max[3]) with max >= min, "
                                  f"got {low}, {high}")
+            self.object_boxes[int(k)] = (low - config.box_margin_m, high + config.box_margin_m)
         self.background_classes = set(int(c) for c in background_classes)
         self.volumes: dict[int, object] = {}
         self.background = None
@@ -207,3 +207,16 @@ class TSDFObjectMapper:
     def scene_mesh(self) -> trimesh.Trimesh | None:
         """The background mesh (world frame, vertex colours), or None when nothing was fused."""
         return None if self.background is None else self._extract(self.background)
+
+
+def reconstruct_sequence(sequence, config: TSDFConfig = TSDFConfig(), *, known_extent: bool = True,
+                         progress=None) -> TSDFObjectMapper:
+    """Fuse every frame of an `engine.datasets` Sequence; object boxes from its GT meshes when
+    `known_extent` (the paper's baseline) and the sequence lists objects. `progress(frame)` per frame."""
+    boxes = gt_object_boxes(sequence.objects) if known_extent and sequence.objects else None
+    mapper = TSDFObjectMapper(config, boxes, background_classes=getattr(sequence, "background_classes", ()))
+    for frame in sequence:
+        mapper.step(frame)
+        if progress is not None:
+            progress(frame)
+    return mapper

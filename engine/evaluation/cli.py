@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from engine.evaluation.report import markdown_tables, write_outputs
     from engine.evaluation.run import evaluate_run
+    from kernels.warp.runtime import BackendUnavailable
 
     args = build_parser().parse_args(argv)
     try:
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
                                   tau_scene_m=args.tau_scene, frame_stride=args.frame_stride, seed=args.seed,
                                   backend=args.backend, evaluate_scene=not args.no_scene)
         metrics = evaluate_run(args.run, args.gt, config, progress=lambda message: print(message, file=sys.stderr))
-    except (EvaluationError, ValueError) as error:
+    except (EvaluationError, ValueError, BackendUnavailable) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     paths = write_outputs(metrics, args.out or args.run / "eval")

@@ -178,57 +178,75 @@ def seen_faces(faces: np.ndarray, seen_vertices: np.ndarray) -> np.ndarray:
     return np.asarray(seen_vertices, dtype=bool)[np.asarray(faces)].any(axis=1)
 
 
+def _seen_surface(gt: PreparedGT, visibility: GTVisibility) -> trimesh.Trimesh | None:
+    """The culled GT surface: subdivided faces with a seen vertex or a seen sample on them."""
+    keep = seen_faces(gt.dense.faces, visibility.dense_vertices)
+    keep[gt.face_index[visibility.points]] = True
+    return gt.dense.submesh([np.flatnonzero(keep)], append=True) if keep.any() else None
+
+
 def surface_metrics(reconstruction: trimesh.Trimesh | None, gt: PreparedGT, *,
                     visibility: GTVisibility | None, thresholds_m: Sequence[float],
                     density_per_m2: float, seed: int, max_points: int, what: str = "reconstruction") -> dict:
-    """Surface protocol against the whole GT (`visibility` None) or its seen part."""
-    if visibility is None:
-        gt_surface, gt_points = gt.dense, gt.points
-    else:
-        keep = seen_faces(gt.dense.faces, visibility.dense_vertices)
-        keep[gt.face_index[visibility.points]] = True
-        gt_points = gt.points[visibility.points]
-        gt_surface = gt.dense.submesh([np.flatnonzero(keep)], append=True) if keep.any() else None
-    if not len(gt_points) or gt_surface is None:
-        return distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
+    """Surface protocol: {"whole": metrics, "seen": metrics (only when `visibility` is given)}.
+
+    The reconstruction is sampled once; its distances to the GT points serve both parts (the
+    seen GT points are a subset of the whole GT points).
+    """
+    seen_points = None if visibility is None else visibility.points
+    seen_surface = None if visibility is None else _seen_surface(gt, visibility)
+    parts = {"whole": (gt.dense, np.ones(len(gt.points), dtype=bool))}
+    if visibility is not None:
+        parts["seen"] = (seen_surface, seen_points if seen_surface is not None else np.zeros(len(gt.points), bool))
     if not has_surface(reconstruction):
-        return distance_metrics(None, None, thresholds_m, len(gt_points))
+        return {part: distance_metrics(None, None, thresholds_m, int(mask.sum())) for part, (_, mask) in parts.items()}
     rec_points, _ = sample_surface(reconstruction, density_per_m2, seed, max_points, what)
-    return distance_metrics(point_to_surface_distance(gt_surface, rec_points),
-                            point_to_surface_distance(reconstruction, gt_points), thresholds_m, len(gt_points))
+    completion = point_to_surface_distance(reconstruction, gt.points)
+    result = {}
+    for part, (surface, mask) in parts.items():
+        if surface is None or not mask.any():
+            result[part] = distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
+        else:
+            result[part] = distance_metrics(point_to_surface_distance(surface, rec_points), completion[mask],
+                                            thresholds_m, int(mask.sum()))
+    return result
 
 
 def vertex_metrics(reconstruction: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, *,
                    seen_vertices: np.ndarray | None, thresholds_m: Sequence[float]) -> dict:
-    """The paper's vertex protocol against the whole GT (`seen_vertices` None) or its culled part."""
+    """The paper's vertex protocol: {"whole": metrics, "seen": metrics (when `seen_vertices` is given)}.
+
+    Seen part: GT vertices of faces with at least one seen vertex (ESLAM's culled mesh).
+    """
     gt_vertices = np.asarray(gt_mesh.vertices, dtype=np.float64)
+    parts = {"whole": gt_vertices}
     if seen_vertices is not None:
         kept_faces = np.asarray(gt_mesh.faces)[seen_faces(gt_mesh.faces, seen_vertices)]
-        gt_vertices = gt_vertices[np.unique(kept_faces.reshape(-1))]
-    if not len(gt_vertices):
-        return distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
-    if reconstruction is None or len(reconstruction.vertices) == 0:
-        return distance_metrics(None, None, thresholds_m, len(gt_vertices))
-    rec_vertices = np.asarray(reconstruction.vertices, dtype=np.float64)
-    return distance_metrics(nearest_point_distance(gt_vertices, rec_vertices),
-                            nearest_point_distance(rec_vertices, gt_vertices), thresholds_m, len(gt_vertices))
+        parts["seen"] = gt_vertices[np.unique(kept_faces.reshape(-1))]
+    result = {}
+    for part, vertices in parts.items():
+        if not len(vertices):
+            result[part] = distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
+        elif reconstruction is None or len(reconstruction.vertices) == 0:
+            result[part] = distance_metrics(None, None, thresholds_m, len(vertices))
+        else:
+            rec_vertices = np.asarray(reconstruction.vertices, dtype=np.float64)
+            result[part] = distance_metrics(nearest_point_distance(vertices, rec_vertices),
+                                            nearest_point_distance(rec_vertices, vertices), thresholds_m,
+                                            len(vertices))
+    return result
 
 
 def all_metrics(reconstruction: trimesh.Trimesh | None, gt: PreparedGT, *, visibility: GTVisibility | None,
                 thresholds_m: Sequence[float], density_per_m2: float, seed: int, max_points: int,
                 what: str = "reconstruction") -> dict:
-    """{protocol: {"whole": metrics, "seen": metrics or None}} for one mesh pair."""
-    result = {}
-    for part, vis in (("whole", None), ("seen", visibility)):
-        if part == "seen" and vis is None:
-            continue
-        result.setdefault("surface", {})[part] = surface_metrics(
-            reconstruction, gt, visibility=vis, thresholds_m=thresholds_m, density_per_m2=density_per_m2,
-            seed=seed, max_points=max_points, what=what)
-        result.setdefault("vertex", {})[part] = vertex_metrics(
-            reconstruction, gt.mesh, seen_vertices=None if vis is None else vis.vertices,
-            thresholds_m=thresholds_m)
-    return result
+    """{"surface": {"whole": m, "seen": m}, "vertex": {...}} for one mesh pair ("seen" only with
+    `visibility`)."""
+    return {"surface": surface_metrics(reconstruction, gt, visibility=visibility, thresholds_m=thresholds_m,
+                                       density_per_m2=density_per_m2, seed=seed, max_points=max_points, what=what),
+            "vertex": vertex_metrics(reconstruction, gt.mesh,
+                                     seen_vertices=None if visibility is None else visibility.vertices,
+                                     thresholds_m=thresholds_m)}
 
 
 def mesh_metrics(reconstruction: trimesh.Trimesh | None, gt: trimesh.Trimesh, *,

@@ -72,16 +72,17 @@ def per_object_figure(metrics: dict, path: Path) -> None:
 
     figure, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.6 * len(entries) + 2), 7), sharex=True)
     width = 0.2
-    for offset, (part, key, name) in enumerate([("seen", "acc_cm", "seen accuracy"), ("seen", "comp_cm", "seen completion"),
-                                                ("whole", "acc_cm", "whole accuracy"),
-                                                ("whole", "comp_cm", "whole completion")]):
+    bars = [("seen", "acc_cm", "seen accuracy"), ("seen", "comp_cm", "seen completion"),
+            ("whole", "acc_cm", "whole accuracy"), ("whole", "comp_cm", "whole completion")]
+    for offset, (part, key, name) in enumerate(bars):
         axes[0].bar(x + (offset - 1.5) * width, values(part, key), width, label=name)
     axes[0].set_ylabel("distance (cm)")
     axes[0].legend(fontsize=8)
     cr_width = 0.8 / len(thresholds)
     for offset, threshold in enumerate(thresholds):
-        axes[1].bar(x + (offset - (len(thresholds) - 1) / 2) * cr_width, values("whole", completion_ratio_key(threshold)),
-                    cr_width, label=f"whole CR {threshold_label(threshold)}")
+        axes[1].bar(x + (offset - (len(thresholds) - 1) / 2) * cr_width,
+                    values("whole", completion_ratio_key(threshold)), cr_width,
+                    label=f"whole CR {threshold_label(threshold)}")
     axes[1].set_ylabel("completion ratio (%)")
     axes[1].set_ylim(0, 100)
     axes[1].legend(fontsize=8)

@@ -1,14 +1,14 @@
 """Evaluate a run folder written by `tools/reconstruct.py` against the scene's ground truth.
 
 Run folder: `config.json` (with `dataset.path`, `method`, `seed`), `meshes/obj_<id>.ply` (world
-frame), `scene.ply` (the background only). Ground truth: the sequence's `scene.json` (objects
+frame), `scene.ply` (the whole reconstructed scene: objects + background). Ground truth: the sequence's `scene.json` (objects
 with their world-frame GT meshes; `scene_mesh` = the whole scene, objects + floor + walls, as
 `scenes.generator` writes it) read through `engine.datasets`.
 
 Object level: every GT object listed in scene.json is evaluated; one without a reconstructed
 mesh counts as fully incomplete (see `engine.evaluation.metrics`). A reconstructed
-`obj_<id>.ply` whose id is not a GT object is refused. Scene level: background plus every object,
-the GT scene mesh against run scene.ply plus every run object mesh.
+`obj_<id>.ply` whose id is not a GT object is refused. Scene level: the GT scene mesh against the
+run's scene.ply (objects + background); a run without scene.ply falls back to its object meshes.
 """
 from __future__ import annotations
 
@@ -139,11 +139,25 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
         for k, info in sorted(gt_objects.items())}
     reconstructions = {k: load_mesh(path, f"reconstructed object {k}") for k, path in rec_paths.items()}
 
+    scene_path = _scene_mesh_path(sequence)
+    scene_gt = None
+    if config.evaluate_scene and scene_path is not None:
+        say("preparing the GT scene mesh")
+        scene_gt = PreparedGT.from_mesh(load_mesh(scene_path, "GT scene mesh"),
+                                        density_per_m2=config.scene_density_per_m2,
+                                        max_edge_m=config.scene_face_max_edge_m, seed=config.seed,
+                                        max_points=config.max_points, what="GT scene")
+    elif config.evaluate_scene:
+        say("no scene_mesh in scene.json: scene-level metrics skipped")
+
     oracle = SeenOracle(sequence, frame_stride=config.frame_stride, backend=config.backend)
-    say(f"culling unseen GT object points over {len(sequence)} frames (stride {config.frame_stride})")
-    masks = oracle.seen_many([prepared[k].visibility_queries() for k in prepared], config.tau_object_m)
+    say(f"culling unseen GT points over {len(sequence)} frames (stride {config.frame_stride})")
+    groups = [([prepared[k].visibility_queries() for k in prepared], config.tau_object_m)]
+    if scene_gt is not None:
+        groups.append(([scene_gt.visibility_queries()], config.tau_scene_m))
+    masks = oracle.seen_groups(groups)
     frames_used = oracle.frames_used
-    visibility = {k: prepared[k].split_visibility(mask) for k, mask in zip(prepared, masks)}
+    visibility = {k: prepared[k].split_visibility(mask) for k, mask in zip(prepared, masks[0])}
 
     say("object metrics")
     per_object = {}
@@ -160,13 +174,9 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
                    for protocol in PROTOCOLS}
 
     scene = None
-    scene_path = _scene_mesh_path(sequence)
-    if config.evaluate_scene:
-        if scene_path is None:
-            say("no scene_mesh in scene.json: scene-level metrics skipped")
-        else:
-            say("scene metrics")
-            scene = _scene_metrics(run_dir, scene_path, reconstructions, sequence, config)
+    if scene_gt is not None:
+        say("scene metrics")
+        scene = _scene_metrics(run_dir, scene_gt, scene_gt.split_visibility(masks[1][0]), reconstructions, config)
 
     return {
         "protocols": dict(PROTOCOLS),
@@ -193,18 +203,13 @@ def _seen_area_pct(gt: PreparedGT, visibility) -> float:
     return float(100.0 * np.mean(visibility.points)) if len(visibility.points) else 0.0
 
 
-def _scene_metrics(run_dir: Path, scene_path: Path, reconstructions: dict[int, trimesh.Trimesh], sequence, config: EvaluationConfig) -> dict:
-    gt_scene = load_mesh(scene_path, "GT scene mesh")
-    rec_background_path = run_dir / "scene.ply"
-    rec_background = load_mesh(rec_background_path, "reconstructed scene") if rec_background_path.is_file() else None
-    rec_scene = _concatenate([rec_background] + list(reconstructions.values()))
-    gt = PreparedGT.from_mesh(gt_scene, density_per_m2=config.scene_density_per_m2,
-                              max_edge_m=config.scene_face_max_edge_m, seed=config.seed,
-                              max_points=config.max_points, what="GT scene")
-    oracle = SeenOracle(sequence, frame_stride=config.frame_stride, backend=config.backend)
-    visibility = gt.split_visibility(oracle.seen(gt.visibility_queries(), config.tau_scene_m))
+def _scene_metrics(run_dir: Path, gt: PreparedGT, visibility, reconstructions: dict[int, trimesh.Trimesh],
+                   config: EvaluationConfig) -> dict:
+    rec_scene_path = run_dir / "scene.ply"
+    rec_scene_file = load_mesh(rec_scene_path, "reconstructed scene") if rec_scene_path.is_file() else None
+    rec_scene = rec_scene_file if rec_scene_file is not None else _concatenate(list(reconstructions.values()))
     metrics = all_metrics(rec_scene, gt, visibility=visibility, thresholds_m=config.thresholds_m,
                           density_per_m2=config.scene_density_per_m2, seed=config.seed,
                           max_points=config.max_points, what="reconstructed scene")
-    return {"includes": "background + all objects", "background_reconstructed": rec_background is not None,
+    return {"includes": "background + all objects", "scene_mesh_written": rec_scene_file is not None,
             "seen_gt_area_pct": _seen_area_pct(gt, visibility), **metrics}

@@ -44,20 +44,34 @@ class SeenOracle:
 
     def seen_many(self, point_sets: SequenceType[np.ndarray], tau_m: float) -> list[np.ndarray]:
         """One [N_i] bool mask per point set (world-frame [N_i, 3]), reading the video once."""
+        return self.seen_groups([(point_sets, tau_m)])[0]
+
+    def seen_groups(self, groups: SequenceType[tuple[SequenceType[np.ndarray], float]]) -> list[list[np.ndarray]]:
+        """Masks for several (point sets, tau) groups (objects at 2 cm, the scene at 3 cm) from one
+        pass over the video: reading the frames costs more than the kernel."""
         from kernels.warp import runtime
         from kernels.warp.culling import VisibilityAccumulator
 
-        sizes = [len(p) for p in point_sets]
-        points = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in point_sets]) \
-            if point_sets else np.zeros((0, 3))
-        accumulator = None
+        prepared = []
+        for point_sets, tau_m in groups:
+            sizes = [len(p) for p in point_sets]
+            points = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in point_sets]) \
+                if point_sets else np.zeros((0, 3))
+            prepared.append((sizes, points, float(tau_m)))
+        accumulators: list = [None] * len(prepared)
         self.frames_used = 0
-        if not len(points):
-            return [np.zeros(0, dtype=bool) for _ in sizes]
-        for frame in self._frames():
-            if accumulator is None:
-                accumulator = VisibilityAccumulator(points, frame.intrinsics, tau_m, runtime.device(self.backend))
-            accumulator.add_frame(frame.depth, frame.T_wc, frame_index=getattr(frame, "index", None))
-            self.frames_used += 1
-        seen = np.zeros(len(points), dtype=bool) if accumulator is None else accumulator.seen
-        return np.split(seen, np.cumsum(sizes)[:-1]) if sizes else []
+        if any(len(points) for _, points, _ in prepared):
+            device = runtime.device(self.backend)
+            for frame in self._frames():
+                for g, (_, points, tau_m) in enumerate(prepared):
+                    if not len(points):
+                        continue
+                    if accumulators[g] is None:
+                        accumulators[g] = VisibilityAccumulator(points, frame.intrinsics, tau_m, device)
+                    accumulators[g].add_frame(frame.depth, frame.T_wc, frame_index=getattr(frame, "index", None))
+                self.frames_used += 1
+        result = []
+        for (sizes, points, _), accumulator in zip(prepared, accumulators):
+            seen = np.zeros(len(points), dtype=bool) if accumulator is None else accumulator.seen
+            result.append(np.split(seen, np.cumsum(sizes)[:-1]) if sizes else [])
+        return result

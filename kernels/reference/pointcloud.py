@@ -4,21 +4,29 @@ Per frame (`integrate`):
 
 1. Pixel counts: an object (instance id != 0) counts in a frame only if at least
    `min_mask_pixels` (100) pixels carry its id. Objects that never count get no slot.
-2. Back-projection: every pixel of a counted object with depth > 0 becomes a world point.
+2. Back-projection: every pixel of a counted object with depth > 0 becomes a world point, unless
+   a pixel of the same id within `edge_window` (2) pixels has valid depth nearer by more than
+   `edge_jump` (5 cm): such a pixel sits behind the object's own silhouette edge, where a dilated
+   or misaligned mask spills onto the background (a band that persists over frames and would
+   otherwise pass rule 5).
 3. Voxel cloud: points are grouped into cubic voxels of the object's current voxel size
    (key = floor(p / voxel_size)). A voxel keeps its observation count, the sum of its points (its
    point is their mean) and the number of distinct frames that saw it.
 4. Bound: an object's cloud never holds more than `max_voxels` voxels. If this frame's voxels
-   together with the stored ones would exceed it, the stored cloud is coarsened first (voxel size
-   doubled; 2x2x2 voxels merge: counts and sums add, the frame count is the maximum of the merged
+   together with the stored ones would exceed it, the stored voxels seen in fewer than
+   `min_frames` frames (unconfirmed, mostly stray pixels) are dropped first, once per frame; if
+   that is not enough, the stored cloud is coarsened (voxel size doubled; 2x2x2 voxels merge: counts and sums add, the frame count is the maximum of the merged
    ones, a lower bound on distinct frames), and the frame is voxelised again at the new size,
    repeatedly until it fits. So the cloud stays bounded by lowering its resolution, never by
    forgetting parts of the object.
 5. Robustness to stray mask pixels (the paper's first limitation): a voxel is *accepted* only if
-   it was seen in at least `min_frames` (2) distinct frames and has at least `min_neighbours` (1)
-   of its 26 neighbour voxels in the cloud. Salt noise in a mask lands on scattered surfaces
-   behind or around the object: such voxels are isolated and seen once, so they never reach the
-   box. Consequence: an object gets its first box on the second frame in which it counts.
+   (a) it was seen in at least `min_frames` (2) distinct frames, (b) at least `min_neighbours` (1)
+   of its 26 neighbour voxels are in the cloud, and (c) among the voxels passing (a) and (b), its
+   26-connected component has at least `min_component_fraction` (0.5) of the voxels of the
+   largest component. Spurious mask pixels and blobs land on surfaces away from the object, at
+   new places in every frame: (a) rejects them, and (c) rejects the rare places where strays of
+   two frames coincide, which are small and detached from the object. Consequence: an object gets
+   its first box on the second frame in which it counts.
 6. Boxes: the accepted voxel points, mapped to the object frame (x_obj = R x_world + t, identity
    unless set with `set_object_frame`), drive `kernels.reference.boxes.grow_boxes`.
 """
@@ -47,12 +55,18 @@ class ObjectCloudConfig:
     """Most voxels one object's cloud holds (memory per object is fixed by it)."""
     min_mask_pixels: int = 100
     """A frame counts for an object only if its mask has at least this many pixels (paper: 100)."""
+    edge_window: int = 2
+    """Half-size of the window searched for nearer same-id pixels, pixels (0 = keep every pixel)."""
+    edge_jump: float = 0.05
+    """A masked pixel this much farther than a same-id pixel in its window is dropped, metres."""
     min_frames: int = 2
     """A voxel reaches the box only if seen in at least this many distinct frames."""
     min_neighbours: int = 1
     """A voxel reaches the box only if at least this many of its 26 neighbour voxels are occupied."""
     box_margin: float = BOX_MARGIN
     """Fraction of the box extent added when a box grows (half on each side; paper: 10 %)."""
+    min_component_fraction: float = 0.5
+    """A voxel reaches the box only if its connected component has this fraction of the largest one's voxels."""
     max_coarsenings: int = 16
     """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
 
@@ -63,6 +77,10 @@ class ObjectCloudConfig:
             raise ValueError(f"max_voxels must be >= 8, got {self.max_voxels}")
         if self.min_mask_pixels < 1 or self.min_frames < 1 or not 0 <= self.min_neighbours <= 26:
             raise ValueError("min_mask_pixels, min_frames must be >= 1 and min_neighbours in [0, 26]")
+        if not 0 <= self.min_component_fraction <= 1:
+            raise ValueError(f"min_component_fraction must lie in [0, 1], got {self.min_component_fraction}")
+        if self.edge_window < 0 or not self.edge_jump > 0:
+            raise ValueError("edge_window must be >= 0 pixels and edge_jump > 0 metres")
         if self.box_margin < 0:
             raise ValueError(f"box_margin must be >= 0, got {self.box_margin}")
 
@@ -122,6 +140,67 @@ class ObjectBoxes:
     """[K, 3] world -> object translation t."""
 
 
+def _pack(keys: np.ndarray) -> np.ndarray:
+    offset = 1 << 20
+    return (keys[:, 0] + offset) | ((keys[:, 1] + offset) << 21) | ((keys[:, 2] + offset) << 42)
+
+
+def large_components(keys: np.ndarray, min_fraction: float) -> np.ndarray:
+    """[N] bool: voxel belongs to a 26-connected component with >= min_fraction of the largest's size."""
+    count = len(keys)
+    if count == 0 or min_fraction <= 0:
+        return np.ones(count, bool)
+    packed = _pack(keys)
+    order = np.argsort(packed)
+    sorted_keys = packed[order]
+    first, second = [], []
+    for offset in NEIGHBOUR_OFFSETS[:13]:  # one of each +/- pair
+        target = _pack(keys + offset)
+        position = np.minimum(np.searchsorted(sorted_keys, target), count - 1)
+        found = sorted_keys[position] == target
+        first.append(np.flatnonzero(found))
+        second.append(order[position[found]])
+    a, b = np.concatenate(first), np.concatenate(second)
+    parent = np.arange(count)
+    while True:
+        root_a, root_b = parent[a], parent[b]
+        differ = root_a != root_b
+        if not differ.any():
+            break
+        smaller = np.minimum(root_a, root_b)[differ]
+        np.minimum.at(parent, root_a[differ], smaller)
+        np.minimum.at(parent, root_b[differ], smaller)
+        while True:  # path compression until every node points at its root
+            compressed = parent[parent]
+            if np.array_equal(compressed, parent):
+                break
+            parent = compressed
+    sizes = np.bincount(parent, minlength=count)
+    return sizes[parent] >= min_fraction * sizes.max()
+
+
+def accepted_voxels(keys, frames, neighbours, config: ObjectCloudConfig) -> np.ndarray:
+    """[N] bool: the voxels that shape the box (rules (a)-(c) of the module docstring)."""
+    candidate = (frames >= config.min_frames) & (neighbours >= config.min_neighbours)
+    accepted = np.zeros(len(keys), bool)
+    accepted[candidate] = large_components(keys[candidate], config.min_component_fraction)
+    return accepted
+
+
+def behind_own_edge(depth: np.ndarray, instance: np.ndarray, window: int, jump: float) -> np.ndarray:
+    """[H, W] bool: a same-id pixel within `window` px has valid depth nearer by more than `jump`."""
+    height, width = depth.shape
+    behind = np.zeros(depth.shape, bool)
+    padded_depth = np.pad(depth.astype(np.float64), window)
+    padded_ids = np.pad(instance, window, constant_values=-1)
+    for dv in range(-window, window + 1):
+        for du in range(-window, window + 1):
+            other = padded_depth[window + dv: window + dv + height, window + du: window + du + width]
+            same = padded_ids[window + dv: window + dv + height, window + du: window + du + width] == instance
+            behind |= same & (other > 0) & (other < depth.astype(np.float64) - jump)
+    return behind
+
+
 def sort_cloud(cloud: VoxelCloud) -> VoxelCloud:
     """The same cloud with voxels in lexicographic key order (for comparisons and determinism)."""
     order = np.lexsort((cloud.keys[:, 2], cloud.keys[:, 1], cloud.keys[:, 0]))
@@ -144,6 +223,8 @@ class _Object:
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
     lower: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     upper: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    tight_lower: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    tight_upper: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     has_box: bool = False
 
 
@@ -204,7 +285,11 @@ class ReferenceObjectClouds:
                 self._slot_of_id[int(instance_id)] = len(self._objects)
                 self._objects.append(_Object(int(instance_id), self.config.voxel_size))
 
-        points, flat = backproject(depth, camera, pose)
+        usable = depth
+        if self.config.edge_window > 0:
+            usable = np.where(behind_own_edge(depth, instance, self.config.edge_window, self.config.edge_jump),
+                              0.0, depth).astype(np.float32)
+        points, flat = backproject(usable, camera, pose)
         ids_of_points = instance.reshape(-1)[flat]
         coarsened, grew, new_boxes = [], [], []
         for instance_id in counted:
@@ -221,18 +306,26 @@ class ReferenceObjectClouds:
                     new_boxes.append(int(instance_id))
         report = GrowthReport(
             self._frame, pixel_counts, counted,
-            np.array(grew, np.int64), np.array(new_boxes, np.int64), np.array(coarsened, np.int64),
+            np.sort(np.array(grew, np.int64)), np.sort(np.array(new_boxes, np.int64)),
+            np.sort(np.array(coarsened, np.int64)),
         )
         self._frame += 1
         return report
 
     def _add_points(self, obj: _Object, points: np.ndarray) -> bool:
-        coarsened = False
-        for _ in range(self.config.max_coarsenings + 1):
+        coarsened = pruned = False
+        for _ in range(self.config.max_coarsenings + 2):
             frame_keys = np.floor(points / obj.voxel_size).astype(np.int64)
             unique, _, (count, sums) = _group(frame_keys, np.ones(len(points), np.int64), points)
             if _merge_keys(obj.keys, unique) <= self.config.max_voxels:
                 break
+            if not pruned and self.config.min_frames > 1:
+                keep = obj.frames >= self.config.min_frames
+                obj.keys, obj.observations, obj.sums, obj.frames = (
+                    obj.keys[keep], obj.observations[keep], obj.sums[keep], obj.frames[keep])
+                obj.neighbours = _count_neighbours(obj.keys)
+                pruned = True
+                continue
             self._coarsen(obj)
             coarsened = True
         else:
@@ -263,7 +356,7 @@ class ReferenceObjectClouds:
         obj.neighbours = _count_neighbours(keys)
 
     def _accepted(self, obj: _Object) -> np.ndarray:
-        return (obj.frames >= self.config.min_frames) & (obj.neighbours >= self.config.min_neighbours)
+        return accepted_voxels(obj.keys, obj.frames, obj.neighbours, self.config)
 
     def _update_box(self, obj: _Object) -> bool:
         accepted = self._accepted(obj)
@@ -271,14 +364,15 @@ class ReferenceObjectClouds:
             return False
         points = obj.sums[accepted] / obj.observations[accepted, None]
         in_object = points @ obj.rotation.T + obj.translation
-        lower, upper, grew = grow_boxes(
-            obj.lower[None], obj.upper[None], np.array([obj.has_box]),
-            in_object.min(axis=0)[None], in_object.max(axis=0)[None], np.array([True]),
+        update = grow_boxes(
+            obj.lower[None], obj.upper[None], obj.tight_lower[None], obj.tight_upper[None],
+            np.array([obj.has_box]), in_object.min(axis=0)[None], in_object.max(axis=0)[None], np.array([True]),
             np.array([0.5 * obj.voxel_size]), self.config.box_margin,
         )
-        obj.lower, obj.upper = lower[0], upper[0]
-        obj.has_box = obj.has_box or bool(grew[0])
-        return bool(grew[0])
+        obj.lower, obj.upper = update.lower[0], update.upper[0]
+        obj.tight_lower, obj.tight_upper = update.tight_lower[0], update.tight_upper[0]
+        obj.has_box = obj.has_box or bool(update.grew[0])
+        return bool(update.grew[0])
 
     def set_object_frame(self, instance_id: int, rotation, translation) -> None:
         """Use x_obj = rotation @ x_world + translation for this object's box; rebuilds its box."""
@@ -286,6 +380,7 @@ class ReferenceObjectClouds:
         obj.rotation, obj.translation = check_object_frame(rotation, translation)
         obj.has_box = False
         obj.lower, obj.upper = np.full(3, np.nan), np.full(3, np.nan)
+        obj.tight_lower, obj.tight_upper = np.full(3, np.nan), np.full(3, np.nan)
         self._update_box(obj)
 
     def _slot(self, instance_id: int) -> int:

@@ -21,11 +21,10 @@ its offloaded loops run in order:
 MLP loops over 64-wide layers stay loops (unrolling them costs ~90 s compile and runs slower,
 DESIGN §4); only samples-per-ray, 3-wide and 8-corner loops are unrolled.
 
-Per-sample scratch is sample-major on CPU (a thread's features contiguous) and feature-major on
-CUDA (consecutive threads' samples contiguous = coalesced), cached by shape.
+Per-sample scratch is feature-major by default (consecutive samples of one feature contiguous:
+coalesced on CUDA, streaming in the CPU reduction); sample-major is a build option. Scratch
+buffers are cached by shape, so steady-state steps allocate nothing.
 """
-
-
 import dataclasses
 import math
 
@@ -60,6 +59,7 @@ def as_ndarray(host: np.ndarray, dtype):
     array = ti.ndarray(dtype, np.shape(host))
     array.from_numpy(np.ascontiguousarray(host, dtype=numpy_type))
     return array
+
 
 MAX_FLAT_INDEX = 2**31 - 1
 """Taichi linearises ndarray indices in int32: every array's element count must stay below this."""
@@ -102,7 +102,10 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
     """Kernels for `spec` in `dtype` (ti.f32 or ti.f64); cached, so equal arguments share compiles.
 
     render_samples: compile-time samples per ray of `render` (24 for keyframe synthesis).
-    feature_major: scratch layout; default per backend (CUDA: feature-major, CPU: sample-major).
+    feature_major: per-sample scratch layout, default feature-major on both backends: coalesced
+        on CUDA, and measured 75 vs 88 ms per step (2 objects x 512 rays, f32, 2 shared cores) on
+        CPU, where the MLP weight-gradient reduction streams one feature over a tile's samples.
+        Sample-major (False) is kept and tested.
     reduction_tile: samples per MLP-gradient reduction tile (default 256 on CUDA, 2048 on CPU).
     """
     backend = runtime.current_backend()
@@ -111,7 +114,7 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
     if dtype not in (ti.f32, ti.f64):
         raise ValueError(f"dtype must be ti.f32 or ti.f64, got {dtype}")
     if feature_major is None:
-        feature_major = backend == "gpu"
+        feature_major = True
     if reduction_tile is None:
         reduction_tile = 256 if backend == "gpu" else 2048
     key = (spec, dtype, int(render_samples), bool(feature_major), int(reduction_tile))
@@ -127,12 +130,17 @@ class NeuralFieldKernels:
     def __init__(self, spec: ModelSpec, dtype, render_samples: int, feature_major: bool, reduction_tile: int):
         self.spec, self.dtype, self.render_samples = spec, dtype, render_samples
         self.feature_major, self.reduction_tile = feature_major, reduction_tile
+        self.register_block = 4
+        """Outputs per pass of a hidden layer (and inputs per pass of its backward): inputs are
+        loaded once per block of 4 outputs instead of once per output, 4 accumulators in registers;
+        the weight-gradient reduction uses 4 x 8 blocks. Only blocks are unrolled, never the
+        64-wide loops."""
         self.numpy_dtype = np.float32 if dtype == ti.f32 else np.float64
         self.geometry = _MlpLayout.of(spec.geometry_widths)
         self.color = _MlpLayout.of(spec.color_widths)
         self._scratch: dict = {}
         self.launches = 0
-        """Number of Taichi kernel launches issued by this object (tests assert it is K-independent)."""
+        """Taichi kernel launches issued through this object (counted at the kernel call)."""
         self._compile()
 
     # ------------------------------------------------------------------ scratch buffers
@@ -147,12 +155,37 @@ class NeuralFieldKernels:
         shape = (batch, features, samples) if self.feature_major else (batch, samples, features)
         return self._buffer(name, shape)
 
+    # ------------------------------------------------------------------ input checks
+    def _check_array(self, name: str, array, shape: tuple, dtype=None) -> None:
+        dtype = dtype or self.dtype
+        if tuple(array.shape) != tuple(shape):
+            raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(array.shape)}")
+        if array.dtype != dtype:
+            raise ValueError(f"{name} must be a {dtype} ndarray for this kernel set, got {array.dtype}")
+
+    def _check_params(self, grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube) -> int:
+        capacity = grid_shape.shape[0]
+        self._check_array("grid_shape", grid_shape, (capacity, self.spec.grid_size))
+        self._check_array("grid_color", grid_color, (capacity, self.spec.grid_size))
+        self._check_array("mlp_geometry", mlp_geometry, (capacity, self.spec.geometry_mlp_size))
+        self._check_array("mlp_color", mlp_color, (capacity, self.spec.color_mlp_size))
+        self._check_array("world_to_cube", world_to_cube, (capacity, 3, 4))
+        return capacity
+
+    def _check_slots(self, slots, count: int, capacity: int, name: str = "slots") -> None:
+        """Shape, dtype and range (one small device->host copy: an out-of-range row would read
+        another allocation's memory inside the kernel)."""
+        self._check_array(name, slots, (count,), ti.i32)
+        host = slots.to_numpy()
+        if count and (host.min() < 0 or host.max() >= capacity):
+            raise ValueError(f"{name} must index params rows in [0, {capacity}), got values in "
+                             f"[{host.min()}, {host.max()}]")
+
     # ------------------------------------------------------------------ public API
     def zero_gradients(self, *gradients) -> None:
         """Zero any number of 2-D gradient ndarrays (one launch each)."""
         for gradient in gradients:
             self._zero2d(gradient)
-            self.launches += 1
 
     def train_step(self, grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube,
                    grad_grid_shape, grad_grid_color, grad_mlp_geometry, grad_mlp_color,
@@ -173,8 +206,19 @@ class NeuralFieldKernels:
         if samples != self.spec.samples_per_ray:
             raise ValueError(f"sample_t has {samples} samples per ray; this kernel set was built for "
                              f"spec.samples_per_ray = {self.spec.samples_per_ray}")
-        if slots.shape[0] != batch:
-            raise ValueError(f"slots has {slots.shape[0]} entries but the rays have {batch} batch entries")
+        capacity = self._check_params(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube)
+        for name, gradient, value in (("grad_grid_shape", grad_grid_shape, grid_shape),
+                                      ("grad_grid_color", grad_grid_color, grid_color),
+                                      ("grad_mlp_geometry", grad_mlp_geometry, mlp_geometry),
+                                      ("grad_mlp_color", grad_mlp_color, mlp_color)):
+            self._check_array(name, gradient, tuple(value.shape))
+        self._check_array("ray_origin", ray_origin, (batch, rays, 3))
+        self._check_array("ray_dir", ray_dir, (batch, rays, 3))
+        self._check_array("target_rgb", target_rgb, (batch, rays, 3))
+        for name, array in (("target_depth", target_depth), ("target_mask", target_mask),
+                            ("ray_weight", ray_weight)):
+            self._check_array(name, array, (batch, rays))
+        self._check_slots(slots, batch, capacity)
         n = rays * samples
         terms = self._buffer("terms", (batch, 4))
         object_weight = self._buffer("object_weight", (batch,))
@@ -192,7 +236,6 @@ class NeuralFieldKernels:
                     terms, object_weight, ray_out, sample_out, sample_grad, act_g, act_c, delta_g, delta_c,
                     float(config.color_weight), float(config.mask_weight), float(config.depth_variance_epsilon),
                     1 if zero_gradients else 0, tiles)
-        self.launches += 1
         return terms
 
     def last_rendered(self, batch: int, rays: int) -> dict:
@@ -211,6 +254,10 @@ class NeuralFieldKernels:
         Buffers are reused by the next call with the same (B, R).
         """
         batch, rays, _ = ray_origin.shape
+        capacity = self._check_params(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube)
+        self._check_array("ray_origin", ray_origin, (batch, rays, 3))
+        self._check_array("ray_dir", ray_dir, (batch, rays, 3))
+        self._check_slots(slots, batch, capacity)
         rgb = self._buffer("render_rgb", (batch, rays, 3))
         depth = self._buffer("render_depth", (batch, rays))
         mask = self._buffer("render_mask", (batch, rays))
@@ -218,7 +265,6 @@ class NeuralFieldKernels:
         act_c = self._sample_buffer("render_act_color", batch, rays, self.color.activation_width)
         self._render(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube, slots, ray_origin, ray_dir,
                      rgb, depth, mask, act_g, act_c, float(min_transmittance))
-        self.launches += 1
         return rgb, depth, mask
 
     def query(self, grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube, points, object_index,
@@ -226,20 +272,21 @@ class NeuralFieldKernels:
         """(occupancy [P], rgb [P,3]) ndarrays of params row object_index[p] (int32 [P]) at
         points [P,3] (world coordinates if points_are_world, else cube); 0 outside the cube."""
         count = points.shape[0]
+        capacity = self._check_params(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube)
+        self._check_array("points", points, (count, 3))
+        self._check_slots(object_index, count, capacity, "object_index")
         occupancy = self._buffer("query_occupancy", (count,))
         rgb = self._buffer("query_rgb", (count, 3))
         act_g = self._sample_buffer("query_act_geometry", 1, count, self.geometry.activation_width)
         act_c = self._sample_buffer("query_act_color", 1, count, self.color.activation_width)
         self._query(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube, points, object_index,
                     1 if points_are_world else 0, occupancy, rgb, act_g, act_c)
-        self.launches += 1
         return occupancy, rgb
 
     def embed(self, grid, points_cube, object_index):
         """[P, L] ndarray: trilinear embedding of grid row object_index[p] at cube points (test hook)."""
         out = self._buffer("embed_out", (points_cube.shape[0], self.spec.grid_levels))
         self._embed(grid, points_cube, object_index, out)
-        self.launches += 1
         return out
 
     # ------------------------------------------------------------------ kernels
@@ -254,6 +301,7 @@ class NeuralFieldKernels:
         geometry, color = self.geometry, self.color
         feature_major = self.feature_major
         tile = self.reduction_tile
+        block = self.register_block
         arr1 = ti.types.ndarray(dtype=dt, ndim=1)
         arr2 = ti.types.ndarray(dtype=dt, ndim=2)
         arr3 = ti.types.ndarray(dtype=dt, ndim=3)
@@ -362,10 +410,29 @@ class NeuralFieldKernels:
             The input (embedding) must already be in columns [0, L) of `act`."""
             num_layers = ti.static(len(layout.layers))
             for layer in ti.static(range(num_layers - 1)):
-                fan_out = ti.static(layout.layers[layer][3])
+                w_off, b_off, fan_in, fan_out = ti.static(layout.layers[layer])
+                in_col = ti.static(layout.input_columns[layer])
                 out_col = ti.static(layout.input_columns[layer + 1])
-                for j in range(fan_out):
-                    sset(act, ks, n, out_col + j, ti.max(layer_pre(params, slot, act, ks, n, layout, layer, j), 0.0))
+                if ti.static(fan_out % block == 0):
+                    # `block` outputs per pass: each input is loaded once per block, not per output
+                    for jb in range(fan_out // block):
+                        acc = ti.Vector([params[slot, b_off + jb * block + q] for q in ti.static(range(block))])
+                        if ti.static(fan_in <= 4):
+                            for i in ti.static(range(fan_in)):
+                                a = sget(act, ks, n, in_col + i)
+                                for q in ti.static(range(block)):
+                                    acc[q] += params[slot, w_off + (jb * block + q) * fan_in + i] * a
+                        else:
+                            for i in range(fan_in):
+                                a = sget(act, ks, n, in_col + i)
+                                for q in ti.static(range(block)):
+                                    acc[q] += params[slot, w_off + (jb * block + q) * fan_in + i] * a
+                        for q in ti.static(range(block)):
+                            sset(act, ks, n, out_col + jb * block + q, ti.max(acc[q], 0.0))
+                else:
+                    for j in range(fan_out):
+                        sset(act, ks, n, out_col + j,
+                             ti.max(layer_pre(params, slot, act, ks, n, layout, layer, j), 0.0))
             last = ti.static(num_layers - 1)
             out_width = ti.static(layout.layers[last][3])
             out = ti.Vector([zero] * out_width, dt=dt)
@@ -391,16 +458,29 @@ class NeuralFieldKernels:
                 in_col = ti.static(layout.input_columns[layer])
                 out_delta_col = ti.static(layout.delta_columns[layer])
                 prev_delta_col = ti.static(layout.delta_columns[layer - 1])
-                for i in range(fan_in):
-                    acc = ti.cast(zero, dt)
-                    if ti.static(fan_out <= 4):
-                        for j in ti.static(range(fan_out)):
-                            acc += params[slot, w_off + j * fan_in + i] * sget(delta, ks, n, out_delta_col + j)
-                    else:
+                if ti.static(fan_out > 4 and fan_in % block == 0):
+                    # `block` inputs per pass: each output delta is loaded once per block
+                    for ib in range(fan_in // block):
+                        acc = ti.Vector([zero] * block, dt=dt)
                         for j in range(fan_out):
-                            acc += params[slot, w_off + j * fan_in + i] * sget(delta, ks, n, out_delta_col + j)
-                    active = sget(act, ks, n, in_col + i) > 0.0
-                    sset(delta, ks, n, prev_delta_col + i, acc if active else ti.cast(zero, dt))
+                            d = sget(delta, ks, n, out_delta_col + j)
+                            for q in ti.static(range(block)):
+                                acc[q] += params[slot, w_off + j * fan_in + ib * block + q] * d
+                        for q in ti.static(range(block)):
+                            i = ib * block + q
+                            active = sget(act, ks, n, in_col + i) > 0.0
+                            sset(delta, ks, n, prev_delta_col + i, acc[q] if active else ti.cast(zero, dt))
+                else:
+                    for i in range(fan_in):
+                        acc = ti.cast(zero, dt)
+                        if ti.static(fan_out <= 4):
+                            for j in ti.static(range(fan_out)):
+                                acc += params[slot, w_off + j * fan_in + i] * sget(delta, ks, n, out_delta_col + j)
+                        else:
+                            for j in range(fan_out):
+                                acc += params[slot, w_off + j * fan_in + i] * sget(delta, ks, n, out_delta_col + j)
+                        active = sget(act, ks, n, in_col + i) > 0.0
+                        sset(delta, ks, n, prev_delta_col + i, acc if active else ti.cast(zero, dt))
             w_off0, _, fan_in0, fan_out0 = ti.static(layout.layers[0])
             d_input = ti.Vector([zero] * fan_in0, dt=dt)
             for j in range(fan_out0):
@@ -417,24 +497,35 @@ class NeuralFieldKernels:
         @ti.func
         def reduce_weight_gradients(grad: ti.template(), slots: ti.template(), act: ti.template(),
                                     delta: ti.template(), layout: ti.template(), batch, n_total, tiles):
+            # A thread owns a (rows_per x cols_per) block of W over one tile: per sample it loads
+            # rows_per deltas and cols_per inputs for rows_per * cols_per multiply-adds.
             for layer in ti.static(range(len(layout.layers))):
-                w_off, _, fan_in, fan_out = ti.static(layout.layers[layer])
+                w_off, b_off, fan_in, fan_out = ti.static(layout.layers[layer])
                 in_col = ti.static(layout.input_columns[layer])
                 d_col = ti.static(layout.delta_columns[layer])
-                for b, t, w in ti.ndrange(batch, tiles, fan_in * fan_out + fan_out):
+                rows_per = ti.static(block if fan_out % block == 0 else fan_out)
+                cols_per = ti.static(2 * block if fan_in % (2 * block) == 0 else fan_in)
+                for b, t, jb, ib in ti.ndrange(batch, tiles, fan_out // rows_per, fan_in // cols_per):
                     start = t * tile
                     stop = ti.min(start + tile, n_total)
-                    acc = ti.cast(zero, dt)
-                    if w < fan_in * fan_out:
-                        j = w // fan_in
-                        i = w - j * fan_in
-                        for n in range(start, stop):
-                            acc += sget(delta, b, n, d_col + j) * sget(act, b, n, in_col + i)
-                    else:
-                        j = w - fan_in * fan_out
-                        for n in range(start, stop):
-                            acc += sget(delta, b, n, d_col + j)
-                    ti.atomic_add(grad[slots[b], w_off + w], acc)
+                    acc = ti.Matrix([[zero] * cols_per for _ in range(rows_per)], dt=dt)
+                    for n in range(start, stop):
+                        d = ti.Vector([sget(delta, b, n, d_col + jb * rows_per + q) for q in ti.static(range(rows_per))])
+                        a = ti.Vector([sget(act, b, n, in_col + ib * cols_per + c) for c in ti.static(range(cols_per))])
+                        for q, c in ti.static(ti.ndrange(rows_per, cols_per)):
+                            acc[q, c] += d[q] * a[c]
+                    slot = slots[b]
+                    for q, c in ti.static(ti.ndrange(rows_per, cols_per)):
+                        ti.atomic_add(grad[slot, w_off + (jb * rows_per + q) * fan_in + ib * cols_per + c], acc[q, c])
+                for b, t, jb in ti.ndrange(batch, tiles, fan_out // rows_per):
+                    start = t * tile
+                    stop = ti.min(start + tile, n_total)
+                    acc = ti.Vector([zero] * rows_per, dt=dt)
+                    for n in range(start, stop):
+                        for q in ti.static(range(rows_per)):
+                            acc[q] += sget(delta, b, n, d_col + jb * rows_per + q)
+                    for q in ti.static(range(rows_per)):
+                        ti.atomic_add(grad[slots[b], b_off + jb * rows_per + q], acc[q])
 
         @ti.kernel
         def zero2d(a: arr2):
@@ -688,7 +779,15 @@ class NeuralFieldKernels:
                 for q in ti.static(range(levels)):
                     out[p, q] = emb[q]
 
-        self._zero2d, self._train, self._render, self._query, self._embed = zero2d, train, render, query, embed
+        self._zero2d, self._train, self._render, self._query, self._embed = (
+            self._counted(kernel) for kernel in (zero2d, train, render, query, embed))
+
+    def _counted(self, kernel):
+        """The Taichi kernel, counting its launches in self.launches."""
+        def launch(*args):
+            self.launches += 1
+            return kernel(*args)
+        return launch
 
 
 def render_image(kernels: NeuralFieldKernels, grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube,

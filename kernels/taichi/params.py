@@ -125,10 +125,12 @@ class ObjectModels:
             setattr(self, name, array)
         self._scratch.clear()
 
-    def array(self, name: str):
+    def array(self, name: str, ndim: int | None = None):
         """The ndarray called `name` (a group, `grad_<group>`, `adam_m_<group>`, `steps`, ...)."""
-        if name not in self._array_specs(1):
-            raise KeyError(f"ObjectModels has no array {name!r}; known: {sorted(self._array_specs(1))}")
+        specs = self._array_specs(1)
+        if name not in specs or (ndim is not None and len(specs[name][1]) != ndim):
+            known = sorted(n for n, (_, shape) in specs.items() if ndim is None or len(shape) == ndim)
+            raise KeyError(f"ObjectModels has no {'' if ndim is None else f'{ndim}-D '}array {name!r}; known: {known}")
         return getattr(self, name)
 
     def scratch(self, name: str, dtype, shape: tuple[int, ...]):
@@ -159,9 +161,12 @@ class ObjectModels:
             _copy_prefix(src, getattr(self, name))
 
     # ------------------------------------------------------------------ slot access helpers
-    def _check_slots(self, slots, what: str) -> np.ndarray:
+    def check_slots(self, slots, what: str) -> np.ndarray:
+        """`slots` as distinct int32 indices in [0, capacity), or an error naming `what`."""
         slots = np.atleast_1d(np.asarray(slots))
-        if slots.ndim != 1 or not np.issubdtype(slots.dtype, np.integer) and slots.size:
+        if slots.size == 0:
+            slots = slots.astype(np.int32)
+        if slots.ndim != 1 or not np.issubdtype(slots.dtype, np.integer):
             raise ValueError(f"{what}: slots must be a 1-D sequence of integers, got {slots!r}")
         slots = slots.astype(np.int32)
         if slots.size and (slots.min() < 0 or slots.max() >= self.capacity):
@@ -177,16 +182,16 @@ class ObjectModels:
 
     def read_rows(self, name: str, slots) -> np.ndarray:
         """[S, n] numpy copy of rows `slots` of a 2-D array, gathered on the device."""
-        slots = self._check_slots(slots, f"read_rows({name!r})")
-        src = self.array(name)
+        slots = self.check_slots(slots, f"read_rows({name!r})")
+        src = self.array(name, ndim=2)
         dst = ti.ndarray(src.dtype, (len(slots), src.shape[1]))
         _gather_rows(src, self._slots_ndarray(slots), dst)
         return dst.to_numpy()
 
     def write_rows(self, name: str, slots, values: np.ndarray) -> None:
         """Write [S, n] `values` into rows `slots` of a 2-D array (cast to the array's dtype)."""
-        slots = self._check_slots(slots, f"write_rows({name!r})")
-        dst = self.array(name)
+        slots = self.check_slots(slots, f"write_rows({name!r})")
+        dst = self.array(name, ndim=2)
         values = np.asarray(values)
         expected = (len(slots), dst.shape[1])
         if values.shape != expected:
@@ -214,7 +219,7 @@ class ObjectModels:
         Each slot's values depend only on (seed, slot). Moments, gradients, step counters and frozen
         flags of those slots are zeroed; transforms are left as they are (use set_transform).
         """
-        slots = self._check_slots(slots, "initialise")
+        slots = self.check_slots(slots, "initialise")
         if len(slots) == 0:
             return
         values = [initial_parameters(self.spec, seed, int(slot)) for slot in slots]
@@ -233,7 +238,7 @@ class ObjectModels:
     # ------------------------------------------------------------------ transforms and flags
     def set_transforms(self, slots, world_to_cube: np.ndarray) -> None:
         """Set [S, 3, 4] world->cube maps [A | b] of `slots`; A must be invertible."""
-        slots = self._check_slots(slots, "set_transforms")
+        slots = self.check_slots(slots, "set_transforms")
         world_to_cube = validate_transforms(world_to_cube, len(slots), "world_to_cube")
         self._write_small("world_to_cube", slots, world_to_cube)
 
@@ -243,18 +248,18 @@ class ObjectModels:
 
     def transforms(self, slots) -> np.ndarray:
         """[S, 3, 4] float64 world->cube maps of `slots`."""
-        slots = self._check_slots(slots, "transforms")
+        slots = self.check_slots(slots, "transforms")
         return self.world_to_cube.to_numpy()[slots].astype(np.float64)
 
     def set_frozen(self, slot: int, grids: bool, mlps: bool) -> None:
         """Freeze (True) or unfreeze the grids and MLPs of one slot for AdamW."""
-        slots = self._check_slots([slot], "set_frozen")
+        slots = self.check_slots([slot], "set_frozen")
         self._write_small("frozen", slots, np.array([[int(bool(grids)), int(bool(mlps))]], np.int32))
 
     # ------------------------------------------------------------------ whole objects
     def get_object(self, slot: int) -> dict[str, np.ndarray]:
         """numpy copy of one slot: groups, moments ([n] each), world_to_cube [3,4], step [], frozen [2]."""
-        slots = self._check_slots([slot], "get_object")
+        slots = self.check_slots([slot], "get_object")
         out = {}
         for name in self.state_names:
             if name in ("steps", "frozen", "world_to_cube"):
@@ -272,7 +277,7 @@ class ObjectModels:
         `adam_m_*`/`adam_v_*` moments and `step` (zero if absent: a fresh optimiser state), and
         `frozen` (zero if absent). Gradients of the slot are zeroed. Unknown keys are an error.
         """
-        slots = self._check_slots([slot], "set_object")
+        slots = self.check_slots([slot], "set_object")
         moment_keys = [name for group in PARAMETER_GROUPS for name in _moment_names(group)]
         known = set(PARAMETER_GROUPS) | set(moment_keys) | {"world_to_cube", "step", "frozen"}
         unknown = sorted(set(values) - known)
@@ -303,7 +308,7 @@ class ObjectModels:
     def copy_object(self, src_slot: int, dst_slot: int) -> None:
         """Copy parameters, moments, step, frozen flags and transform of one slot into another."""
         if int(src_slot) == int(dst_slot):
-            self._check_slots([src_slot], "copy_object")
+            self.check_slots([src_slot], "copy_object")
             return
         self.set_object(dst_slot, self.get_object(src_slot))
 

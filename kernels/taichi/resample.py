@@ -113,7 +113,7 @@ def resample_grids(models: ObjectModels, slots, new_world_to_cube: np.ndarray, s
     off or the grids are reinitialised; MLPs, MLP moments and step counters are untouched. The
     slots' transforms become `new_world_to_cube`.
     """
-    slots = models._check_slots(slots, "resample_grids")
+    slots = models.check_slots(slots, "resample_grids")
     new = validate_transforms(new_world_to_cube, len(slots), "resample_grids: new_world_to_cube")
     # Map with the transforms as stored (rounded to the model dtype), so an unchanged box is exact.
     new = new.astype(models.np_dtype).astype(np.float64)

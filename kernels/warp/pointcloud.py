@@ -25,6 +25,7 @@ from kernels.reference.pointcloud import (
     ObjectBoxes,
     ObjectCloudConfig,
     VoxelCloud,
+    accepted_voxels,
     check_object_frame,
     sort_cloud,
 )
@@ -136,6 +137,8 @@ def insert_pixels(
     table_size: int,
     max_voxels: int,
     max_probes: int,
+    edge_window: int,
+    edge_jump: wp.float64,
     keys: wp.array(dtype=wp.int64),
     occupied: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
@@ -155,6 +158,17 @@ def insert_pixels(
     z = wp.float64(depth[v, u])
     if z <= wp.float64(0.0):
         return
+    height = depth.shape[0]
+    width = depth.shape[1]
+    for dv in range(-edge_window, edge_window + 1):
+        for du in range(-edge_window, edge_window + 1):
+            vv = v + dv
+            uu = u + du
+            if vv >= 0 and vv < height and uu >= 0 and uu < width:
+                if instance[vv, uu] == instance_id:
+                    other = wp.float64(depth[vv, uu])
+                    if other > wp.float64(0.0) and other < z - edge_jump:
+                        return
     point = backproject_pixel(u, v, z, intrinsics, rotation, translation)
     size = voxel_size[slot]
     fi = wp.floor(point[0] / size)
@@ -242,8 +256,9 @@ def clear_slots(
     occupied: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
     voxel_size: wp.array(dtype=wp.float64),
+    size_factor: wp.float64,
 ):
-    """Empty the tables of `slots` and double their voxel size (the first half of a coarsening)."""
+    """Empty the tables of `slots` and scale their voxel size (the first half of a rebuild)."""
     tid = wp.tid()
     slot = slots[tid // table_size]
     index = slot * table_size + tid % table_size
@@ -258,7 +273,7 @@ def clear_slots(
     if tid % table_size == 0:
         occupied[slot] = 0
         overflow[slot] = 0
-        voxel_size[slot] = voxel_size[slot] * wp.float64(2.0)
+        voxel_size[slot] = voxel_size[slot] * size_factor
 
 
 @wp.kernel
@@ -267,6 +282,8 @@ def reinsert_coarser(
     table_size: int,
     max_voxels: int,
     epoch: int,
+    halve: int,
+    min_keep_frames: int,
     old_keys: wp.array(dtype=wp.int64),
     old_observations: wp.array(dtype=wp.int32),
     old_frames: wp.array(dtype=wp.int32),
@@ -279,20 +296,20 @@ def reinsert_coarser(
     sums: wp.array(dtype=wp.vec3d),
     created: wp.array(dtype=wp.int32),
 ):
-    """Merge each committed voxel into its parent voxel of twice the size (floor(index / 2))."""
+    """Re-insert committed voxels seen in >= min_keep_frames frames; with halve, into their parent
+    voxel of twice the size (floor(index / 2)), merging."""
     tid = wp.tid()
     slot = slots[tid // table_size]
     index = slot * table_size + tid % table_size
     key = old_keys[index]
     count = old_observations[index]
-    if key == EMPTY or count == 0:
+    if key == EMPTY or count == 0 or old_frames[index] < min_keep_frames:
         return
     ijk = unpack_key(key)
-    # (n - (n & 1)) / 2 is floor(n / 2) for negative n too.
-    target = claim_entry(
-        keys, occupied, overflow, slot, table_size, max_voxels, table_size,
-        (ijk[0] - (ijk[0] & 1)) // 2, (ijk[1] - (ijk[1] & 1)) // 2, (ijk[2] - (ijk[2] & 1)) // 2,
-    )
+    if halve != 0:
+        # (n - (n & 1)) // 2 is floor(n / 2) for negative n too.
+        ijk = wp.vec3i((ijk[0] - (ijk[0] & 1)) // 2, (ijk[1] - (ijk[1] & 1)) // 2, (ijk[2] - (ijk[2] & 1)) // 2)
+    target = claim_entry(keys, occupied, overflow, slot, table_size, max_voxels, table_size, ijk[0], ijk[1], ijk[2])
     if target < 0:
         return
     wp.atomic_add(observations, target, count)
@@ -372,6 +389,8 @@ class ObjectClouds:
         self.slot_of_id = wp.array(self._slot_of_id_host, dtype=wp.int32, device=self.device)
         self._lower = np.zeros((0, 3))
         self._upper = np.zeros((0, 3))
+        self._tight_lower = np.zeros((0, 3))
+        self._tight_upper = np.zeros((0, 3))
         self._has_box = np.zeros(0, bool)
         self._voxel_size = np.zeros(0)
         self._rotation = np.zeros((0, 3, 3))
@@ -413,6 +432,8 @@ class ObjectClouds:
         self._slot_of_id_host[instance_id] = slot
         self._lower = np.vstack([self._lower, np.full((1, 3), np.nan)])
         self._upper = np.vstack([self._upper, np.full((1, 3), np.nan)])
+        self._tight_lower = np.vstack([self._tight_lower, np.full((1, 3), np.nan)])
+        self._tight_upper = np.vstack([self._tight_upper, np.full((1, 3), np.nan)])
         self._has_box = np.append(self._has_box, False)
         self._voxel_size = np.append(self._voxel_size, self.config.voxel_size)
         self._rotation = np.concatenate([self._rotation, np.eye(3)[None]])
@@ -468,17 +489,20 @@ class ObjectClouds:
         depth_array, instance_array = self._frame_arrays(depth, instance)
         rotation, translation = pose_arguments(pose)
         coarsened = np.zeros(self._slot_capacity, bool)
+        pruned = np.zeros(self._slot_capacity, bool)
         self._out_of_range.zero_()
-        for attempt in range(self.config.max_coarsenings + 2):
+        for attempt in range(self.config.max_coarsenings + 3):
             self.active.assign(active)
             wp.launch(
                 insert_pixels, dim=depth.shape, device=self.device,
                 inputs=[depth_array, instance_array, self.slot_of_id, self.active, self.voxel_size,
                         intrinsics_argument(camera), rotation, translation, self.table_size,
-                        self.config.max_voxels, self._max_probes, self.keys, self.occupied, self.overflow,
+                        self.config.max_voxels, self._max_probes, self.config.edge_window,
+                        float(self.config.edge_jump), self.keys, self.occupied, self.overflow,
                         self.pending, self.pending_sums, self._out_of_range],
             )
             if self._out_of_range.numpy()[0]:
+                self._rebuild(slots, halve=False, keep_unconfirmed=True)  # roll the frame back
                 raise ValueError(
                     f"frame {self._frame - 1}: points lie beyond {KEY_OFFSET - 2} voxels from the origin "
                     "(check depth units and T_wc translation)"
@@ -486,12 +510,18 @@ class ObjectClouds:
             overflowed = np.flatnonzero((self.overflow.numpy() != 0) & (active != 0))
             if len(overflowed) == 0:
                 break
-            if attempt > self.config.max_coarsenings:
+            if attempt > self.config.max_coarsenings + 1:
                 ids = [self._instance_ids[s] for s in overflowed]
                 raise RuntimeError(f"objects {ids}: cloud exceeds max_voxels after "
                                    f"{self.config.max_coarsenings} coarsenings")
-            self._coarsen(overflowed)
-            coarsened[overflowed] = True
+            can_prune = overflowed[~pruned[overflowed]] if self.config.min_frames > 1 else overflowed[:0]
+            grow = np.setdiff1d(overflowed, can_prune)
+            if len(can_prune):
+                self._rebuild(can_prune, halve=False)
+                pruned[can_prune] = True
+            if len(grow):
+                self._rebuild(grow, halve=True)
+                coarsened[grow] = True
             active = np.zeros(self._slot_capacity, np.int32)
             active[overflowed] = 1
 
@@ -504,12 +534,15 @@ class ObjectClouds:
         wp.launch(count_new_neighbours, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self._epoch, self.keys, self.created, self.neighbours])
         grew = self._update_boxes(slots)
-        report.grew = np.array([self._instance_ids[s] for s in slots[grew[0]]], np.int64)
-        report.new_boxes = np.array([self._instance_ids[s] for s in slots[grew[1]]], np.int64)
-        report.coarsened = np.array([self._instance_ids[s] for s in np.flatnonzero(coarsened)], np.int64)
+        ids = self.instance_ids
+        report.grew = np.sort(ids[slots[grew[0]]])
+        report.new_boxes = np.sort(ids[slots[grew[1]]])
+        report.coarsened = np.sort(ids[np.flatnonzero(coarsened)])
         return report
 
-    def _coarsen(self, slots: np.ndarray) -> None:
+    def _rebuild(self, slots: np.ndarray, halve: bool, keep_unconfirmed: bool = False) -> None:
+        """Drop this frame's pending points and, unless halve or keep_unconfirmed, the voxels seen in
+        fewer than min_frames frames; with halve, merge into voxels twice as large."""
         if self._scratch is None:
             self._scratch = {name: wp.empty_like(getattr(self, name))
                              for name in ("keys", "observations", "frames", "sums")}
@@ -520,16 +553,17 @@ class ObjectClouds:
         wp.launch(clear_slots, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self.keys, self.observations, self.frames, self.sums,
                           self.pending, self.pending_sums, self.neighbours, self.created, self.occupied,
-                          self.overflow, self.voxel_size])
+                          self.overflow, self.voxel_size, 2.0 if halve else 1.0])
         self._epoch += 1
         wp.launch(reinsert_coarser, dim=dim, device=self.device,
-                  inputs=[slot_list, self.table_size, self.config.max_voxels, self._epoch,
-                          self._scratch["keys"], self._scratch["observations"], self._scratch["frames"],
+                  inputs=[slot_list, self.table_size, self.config.max_voxels, self._epoch, int(halve),
+                          0 if halve or keep_unconfirmed else self.config.min_frames, self._scratch["keys"], self._scratch["observations"], self._scratch["frames"],
                           self._scratch["sums"], self.keys, self.occupied, self.overflow, self.observations,
                           self.frames, self.sums, self.created])
         wp.launch(count_new_neighbours, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self._epoch, self.keys, self.created, self.neighbours])
-        self._voxel_size[slots] *= 2.0
+        if halve:
+            self._voxel_size[slots] *= 2.0
 
     def _accepted_bounds(self, slots: np.ndarray):
         self.lower.fill_(wp.vec3d(np.inf, np.inf, np.inf))
@@ -543,12 +577,24 @@ class ObjectClouds:
         return self.lower.numpy()[slots], self.upper.numpy()[slots], self.accepted_count.numpy()[slots] > 0
 
     def _update_boxes(self, slots: np.ndarray):
+        # The device bounds cover every voxel passing rules (a) and (b); when they fit the box, so
+        # does the subset passing (c), so the host-side component rule runs only for objects whose
+        # box is about to grow (rare, thanks to the margin).
         points_lower, points_upper, has_points = self._accepted_bounds(slots)
         had_box = self._has_box[slots].copy()
-        lower, upper, grew = grow_boxes(
-            self._lower[slots], self._upper[slots], had_box, points_lower, points_upper, has_points,
-            0.5 * self._voxel_size[slots], self.config.box_margin,
-        )
+        arguments = (self._lower[slots], self._upper[slots], self._tight_lower[slots], self._tight_upper[slots],
+                     had_box)
+        half_voxel = 0.5 * self._voxel_size[slots]
+        may_grow = grow_boxes(*arguments, points_lower, points_upper, has_points, half_voxel,
+                              self.config.box_margin).grew
+        for position in np.flatnonzero(may_grow):
+            cloud = self._read_cloud(int(slots[position]))
+            local = cloud.points[cloud.accepted] @ self._rotation[slots[position]].T \
+                + self._translation[slots[position]]
+            points_lower[position], points_upper[position] = local.min(axis=0), local.max(axis=0)
+        update = grow_boxes(*arguments, points_lower, points_upper, has_points, half_voxel, self.config.box_margin)
+        lower, upper, grew = update.lower, update.upper, update.grew
+        self._tight_lower[slots], self._tight_upper[slots] = update.tight_lower, update.tight_upper
         self._lower[slots], self._upper[slots] = lower, upper
         self._has_box[slots] |= grew
         return grew, grew & ~had_box
@@ -576,6 +622,7 @@ class ObjectClouds:
         self._upload_slot(slot)
         self._has_box[slot] = False
         self._lower[slot] = self._upper[slot] = np.nan
+        self._tight_lower[slot] = self._tight_upper[slot] = np.nan
         self._update_boxes(np.array([slot]))
 
     def voxel_size_of(self, instance_id: int) -> float:
@@ -583,7 +630,9 @@ class ObjectClouds:
 
     def cloud(self, instance_id: int) -> VoxelCloud:
         """The object's voxel cloud (voxel means in world coordinates), copied to the host."""
-        slot = self._slot(instance_id)
+        return sort_cloud(self._read_cloud(self._slot(instance_id)))
+
+    def _read_cloud(self, slot: int) -> VoxelCloud:
         part = slice(slot * self.table_size, (slot + 1) * self.table_size)
         keys = self.keys[part].numpy()
         observations = self.observations[part].numpy().astype(np.int64)
@@ -594,9 +643,9 @@ class ObjectClouds:
         points = self.sums[part].numpy()[used] / observations[:, None]
         mask = (1 << KEY_BITS) - 1
         ijk = np.stack([(keys >> (KEY_BITS * axis)) & mask for axis in range(3)], axis=1) - KEY_OFFSET
-        accepted = (frames >= self.config.min_frames) & (neighbours >= self.config.min_neighbours)
-        return sort_cloud(VoxelCloud(float(self._voxel_size[slot]), ijk.astype(np.int64), points,
-                                     observations, frames, neighbours, accepted))
+        ijk = ijk.astype(np.int64)
+        accepted = accepted_voxels(ijk, frames, neighbours, self.config)
+        return VoxelCloud(float(self._voxel_size[slot]), ijk, points, observations, frames, neighbours, accepted)
 
     def boxes(self) -> ObjectBoxes:
         """All boxes in slot order (object frame; NaN where an object has no box yet)."""

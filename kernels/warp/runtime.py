@@ -16,7 +16,6 @@ def device(backend: str = "cpu") -> str:
     if backend not in ("cpu", "gpu"):
         raise ValueError(f"backend must be 'cpu' or 'gpu', got {backend!r}")
     if not _initialised:
-        wp.config.quiet = True
         wp.init()
         _initialised = True
     if backend == "gpu":

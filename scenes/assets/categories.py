@@ -185,7 +185,7 @@ def _paint_book(canvas, rng, size):
     band = (y >= sy) & (y <= sy + sz)
     pages = band & (x < 2 * sx + sy)
     paper = tx.random_colour(rng, hue=(0.1, 0.15), sat=(0.05, 0.2), val=(0.85, 0.97))
-    lines = 0.9 + 0.1 * np.sin(2 * np.pi * (y - sy) / 0.003)
+    lines = 0.9 + 0.1 * np.sin(2 * np.pi * (y - sy) / canvas.feature(0.003))
     rgb[pages] = paper * lines[pages][:, None]
     front = (y > sy + sz) & (x < sx)
     ink = tx.random_colour(rng, sat=(0.0, 1.0), val=(0.0, 1.0))
@@ -270,7 +270,7 @@ def _toy(rng) -> list[Part]:
     colours = [tx.random_colour(rng, sat=(0.6, 1.0), val=(0.6, 1.0)) for _ in range(rng.integers(2, 4))]
     paint = _material(rng, tx.speckle, colours) if rng.random() < 0.6 else _material(rng, tx.checker, None,
                                                                                       tuple(colours[:2]))
-    part = blob(rng, radii, paint, roughness=rng.uniform(0.15, 0.35), flat_bottom=0.25)
+    part = blob(rng, radii, paint, roughness=rng.uniform(0.15, 0.35), flat_bottom=0.1)
     return [part.moved(rotation_z(rng.uniform(0, 2 * np.pi)))]
 
 
@@ -310,8 +310,12 @@ def _lamp(rng) -> list[Part]:
 # ----------------------------------------------------------------------------------- furniture
 
 
+def _board(size, material, centre) -> Part:
+    return box(size, material, centre=centre, packed=True)
+
+
 def _legs_at(corners_xy, size_xy, z0, z1, material) -> list[Part]:
-    return [box((size_xy, size_xy, z1 - z0), material, centre=(x, y, 0.5 * (z0 + z1))) for x, y in corners_xy]
+    return [_board((size_xy, size_xy, z1 - z0), material, (x, y, 0.5 * (z0 + z1))) for x, y in corners_xy]
 
 
 def _chair(rng) -> list[Part]:
@@ -326,18 +330,18 @@ def _chair(rng) -> list[Part]:
     parts = _legs_at([(-hx, -hy), (hx, -hy)], leg, 0.0, seat_bottom + 0.001, frame)
     # Rear legs run on up as the backrest posts.
     parts += _legs_at([(-hx, hy), (hx, hy)], leg, 0.0, seat_h + back_h, frame)
-    parts.append(box((width, depth, seat_t), seat_m, centre=(0, 0, seat_h - 0.5 * seat_t)))
+    parts.append(_board((width, depth, seat_t), seat_m, (0, 0, seat_h - 0.5 * seat_t)))
     panel_h = rng.uniform(0.08, 0.2)
     panel_t = rng.uniform(0.012, 0.02)
     inner_w = width - 2 * leg + 0.002
-    parts.append(box((inner_w, panel_t, panel_h), frame, centre=(0, hy, seat_h + back_h - 0.02 - 0.5 * panel_h)))
+    parts.append(_board((inner_w, panel_t, panel_h), frame, (0, hy, seat_h + back_h - 0.02 - 0.5 * panel_h)))
     for _ in range(rng.integers(0, 3)):  # optional lower slats
         z = seat_h + rng.uniform(0.08, 0.5) * (back_h - panel_h - 0.04)
-        parts.append(box((inner_w, panel_t * 0.8, rng.uniform(0.02, 0.04)), frame, centre=(0, hy, z)))
+        parts.append(_board((inner_w, panel_t * 0.8, rng.uniform(0.02, 0.04)), frame, (0, hy, z)))
     if rng.random() < 0.5:  # stretchers between the legs
         z = rng.uniform(0.1, 0.2)
         for x in (-hx, hx):
-            parts.append(box((0.6 * leg, depth - 2 * leg + 0.002, 0.6 * leg), frame, centre=(x, 0, z)))
+            parts.append(_board((0.6 * leg, depth - 2 * leg + 0.002, 0.6 * leg), frame, (x, 0, z)))
     return parts
 
 
@@ -347,7 +351,7 @@ def _table(rng) -> list[Part]:
     wood_m = _material(rng, tx.wood)
     if rng.random() < 0.3:  # round pedestal table
         radius = rng.uniform(0.4, 0.6)
-        top = cylinder(radius, top_t, wood_m, segments=64, z0=height - top_t)
+        top = cylinder(radius, top_t, wood_m, segments=64, z0=height - top_t).with_planar_uv()
         column_r = rng.uniform(0.035, 0.06)
         column = cylinder(column_r, height - top_t + 0.002 - 0.02, wood_m, segments=32, z0=0.02)
         foot = lathe([(0.0, 0.0), (radius * 0.55, 0.0), (radius * 0.55, 0.01), (column_r * 1.5, 0.03),
@@ -358,15 +362,15 @@ def _table(rng) -> list[Part]:
     inset = rng.uniform(0.02, 0.08)
     leg_m = wood_m if rng.random() < 0.6 else _material(rng, tx.metal)
     hx, hy = 0.5 * length - inset - 0.5 * leg, 0.5 * width - inset - 0.5 * leg
-    parts = [box((length, width, top_t), wood_m, centre=(0, 0, height - 0.5 * top_t))]
+    parts = [_board((length, width, top_t), wood_m, (0, 0, height - 0.5 * top_t))]
     parts += _legs_at([(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)], leg, 0.0, height - top_t + 0.001, leg_m)
     if rng.random() < 0.6:  # apron boards under the top
         apron_h, apron_t = rng.uniform(0.06, 0.1), 0.02
         z = height - top_t - 0.5 * apron_h + 0.0005
         for y in (-hy, hy):
-            parts.append(box((2 * hx - leg + 0.002, apron_t, apron_h), wood_m, centre=(0, y, z)))
+            parts.append(_board((2 * hx - leg + 0.002, apron_t, apron_h), wood_m, (0, y, z)))
         for x in (-hx, hx):
-            parts.append(box((apron_t, 2 * hy - leg + 0.002, apron_h), wood_m, centre=(x, 0, z)))
+            parts.append(_board((apron_t, 2 * hy - leg + 0.002, apron_h), wood_m, (x, 0, z)))
     return parts
 
 
@@ -379,7 +383,8 @@ def _stool(rng) -> list[Part]:
     wood_m = _material(rng, tx.wood)
     seat_m = wood_m if rng.random() < 0.5 else _material(rng, tx.fabric)
     seat = lathe([(0.0, height - seat_t), (seat_r - 0.01, height - seat_t), (seat_r, height - seat_t + 0.01),
-                  (seat_r, height - 0.008), (seat_r - 0.008, height), (0.0, height)], seat_m, segments=64)
+                  (seat_r, height - 0.008), (seat_r - 0.008, height), (0.0, height)], seat_m,
+                 segments=64).with_planar_uv()
     top_r, foot_r = 0.65 * seat_r, seat_r * rng.uniform(0.85, 1.15)
     angles = 2 * np.pi * (np.arange(n_legs) + 0.5) / n_legs
     tops = np.stack([top_r * np.cos(angles), top_r * np.sin(angles), np.full(n_legs, height - 0.5 * seat_t)], 1)
@@ -407,13 +412,13 @@ def _sofa(rng) -> list[Part]:
     cushion_cloth = cloth if rng.random() < 0.6 else _material(rng, tx.fabric)
     feet_m = _material(rng, tx.wood)
     inner_w = width - 2 * arm_w
-    parts = [box((inner_w + 0.002, depth - back_t + 0.002, base_top - foot_h), cloth,
-                 centre=(0, -0.5 * back_t, 0.5 * (foot_h + base_top))),
-             box((inner_w + 0.002, back_t, back_h - foot_h), cloth,
-                 centre=(0, 0.5 * (depth - back_t), 0.5 * (foot_h + back_h)))]
+    parts = [_board((inner_w + 0.002, depth - back_t + 0.002, base_top - foot_h), cloth,
+                    (0, -0.5 * back_t, 0.5 * (foot_h + base_top))),
+             _board((inner_w + 0.002, back_t, back_h - foot_h), cloth,
+                    (0, 0.5 * (depth - back_t), 0.5 * (foot_h + back_h)))]
     for side in (-1, 1):
-        parts.append(box((arm_w, depth, arm_h - foot_h), cloth,
-                         centre=(side * 0.5 * (width - arm_w), 0, 0.5 * (foot_h + arm_h))))
+        parts.append(_board((arm_w, depth, arm_h - foot_h), cloth,
+                            (side * 0.5 * (width - arm_w), 0, 0.5 * (foot_h + arm_h))))
     for x in (-0.5 * width + 0.05, 0.5 * width - 0.05):
         for y in (-0.5 * depth + 0.05, 0.5 * depth - 0.05):
             parts.append(cylinder(0.02, foot_h + 0.002, feet_m, segments=16).moved(translation=(x, y, 0.0)))
@@ -424,15 +429,15 @@ def _sofa(rng) -> list[Part]:
     for k in range(n_seats):
         cx = -0.5 * inner_w + (k + 0.5) * seat_w
         parts.append(superellipsoid((0.5 * seat_w - 0.005, 0.5 * seat_d - 0.01, 0.5 * cushion_h), (0.3, 0.3),
-                                    cushion_cloth, rows=16, segments=32, planar_uv=True,
-                                    centre=(cx, -0.5 * back_t, base_top + 0.5 * cushion_h - 0.005)))
+                                    cushion_cloth, rows=16, segments=32,
+                                    centre=(cx, -0.5 * back_t, base_top + 0.5 * cushion_h - 0.005)).with_planar_uv())
     return parts
 
 
 def _cushion(rng) -> list[Part]:
     half = (rng.uniform(0.17, 0.25), rng.uniform(0.17, 0.25), rng.uniform(0.05, 0.08))
     part = superellipsoid(half, (rng.uniform(0.3, 0.5), rng.uniform(0.2, 0.4)), _material(rng, tx.fabric),
-                          rows=24, segments=48, planar_uv=True)
+                          rows=24, segments=48).with_planar_uv()
     return [part]
 
 

@@ -46,14 +46,20 @@ class Part:
         return dataclasses.replace(self, vertices=v + np.asarray(translation, float))
 
 
+    def with_planar_uv(self) -> "Part":
+        """The part textured by a projection from above (u = x, v = y over its bounding box).
+
+        Flat-topped round or cushion-like parts look right this way; wrapped UVs would make the
+        pattern converge to a pole at the centre of the top.
+        """
+        lo, hi = self.vertices[:, :2].min(axis=0), self.vertices[:, :2].max(axis=0)
+        uv = np.clip((self.vertices[:, :2] - lo) / (hi - lo), 0.0, 1.0)
+        return dataclasses.replace(self, uv=uv, chart_m=(float(hi[0] - lo[0]), float(hi[1] - lo[1])))
+
+
 def rotation_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotation_x(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -122,11 +128,28 @@ def lathe(profile_rz, material: Material, segments: int = 48) -> Part:
     return grid_part(rings, material)
 
 
-def box(size, material: Material, centre=(0.0, 0.0, 0.0)) -> Part:
-    """An axis-aligned box; its six faces unfold into one cross-shaped chart of uniform scale.
+def _shelf_pack(sizes):
+    """Origins for rectangles (w, h) packed on shelves into a near-square; returns (origins, width, height)."""
+    total = sum(w * h for w, h in sizes)
+    width = max(max(w for w, _ in sizes), np.sqrt(total))
+    origins = [None] * len(sizes)
+    x = y = shelf_h = 0.0
+    for k in sorted(range(len(sizes)), key=lambda k: -sizes[k][1]):
+        w, h = sizes[k]
+        if x + w > width * (1 + 1e-9):
+            x, y, shelf_h = 0.0, y + shelf_h, 0.0
+        origins[k] = (x, y)
+        x, shelf_h = x + w, max(shelf_h, h)
+    return origins, width, y + shelf_h
 
-    Chart layout (metres): the four sides form a band (front -y, right +x, back +y, left -x) of
-    width 2(sx + sy) and height sz; bottom and top hang below and above the front face.
+
+def box(size, material: Material, centre=(0.0, 0.0, 0.0), packed: bool = False) -> Part:
+    """An axis-aligned box; its six faces share one chart of uniform metric scale.
+
+    Default chart layout (metres), the unfolded net: the four sides form a band (front -y, right +x,
+    back +y, left -x) of width 2(sx + sy) and height sz; bottom and top hang below and above the
+    front face — painters can address faces by region (book covers, spines). ``packed`` instead
+    shelf-packs the faces into a near-square chart, wasting far fewer texels on flat boards.
     """
     sx, sy, sz = (float(s) for s in size)
     lo = np.asarray(centre, float) - 0.5 * np.array([sx, sy, sz])
@@ -141,6 +164,9 @@ def box(size, material: Material, centre=(0.0, 0.0, 0.0)) -> Part:
         (lo + ey, ex, -ey, (0.0, 0.0)),
     ]
     width, height = 2 * (sx + sy), sz + 2 * sy
+    if packed:
+        origins, width, height = _shelf_pack([(np.linalg.norm(du), np.linalg.norm(dv)) for _, du, dv, _ in faces_def])
+        faces_def = [(o, du, dv, chart_origin) for (o, du, dv, _), chart_origin in zip(faces_def, origins)]
     vertices, uv, faces = [], [], []
     for k, (origin, du, dv, (cu, cv)) in enumerate(faces_def):
         corners = [origin, origin + du, origin + du + dv, origin + dv]
@@ -195,12 +221,8 @@ def tube(path, radii, material: Material, segments: int = 16) -> Part:
 
 
 def superellipsoid(half_size, exponents, material: Material, rows: int = 24, segments: int = 48,
-                   centre=(0.0, 0.0, 0.0), planar_uv: bool = False) -> Part:
-    """A rounded box-like solid |x/a|^(2/e2) ... ; exponents (e1 vertical, e2 around) < 1 are boxy.
-
-    ``planar_uv`` projects the texture from above (u = x, v = y) instead of wrapping it around, so
-    patterns on flat-topped cushions stay straight instead of converging to a pole.
-    """
+                   centre=(0.0, 0.0, 0.0)) -> Part:
+    """A rounded box-like solid |x/a|^(2/e2) ... ; exponents (e1 vertical, e2 around) < 1 are boxy."""
     ax, ay, az = half_size
     e1, e2 = exponents
     eta = np.linspace(-np.pi / 2, np.pi / 2, rows + 1)[:, None]
@@ -214,13 +236,8 @@ def superellipsoid(half_size, exponents, material: Material, rows: int = 24, seg
     x = ax * ce * spow(np.cos(omega), e2)
     y = ay * ce * spow(np.sin(omega), e2)
     z = az * np.broadcast_to(se, x.shape)
-    rings = np.stack([x, y, z], axis=-1)
-    part = grid_part(rings + np.asarray(centre, float), material)
-    if planar_uv:
-        flat = np.concatenate([rings, rings[:, :1]], axis=1).reshape(-1, 3)
-        part.uv = np.clip(0.5 + 0.5 * flat[:, :2] / np.array([ax, ay]), 0.0, 1.0)
-        part.chart_m = (2.0 * ax, 2.0 * ay)
-    return part
+    rings = np.stack([x, y, z], axis=-1) + np.asarray(centre, float)
+    return grid_part(rings, material)
 
 
 def blob(rng: np.random.Generator, radii, material: Material, roughness: float = 0.25,
@@ -288,8 +305,11 @@ def merge_parts(parts: list[Part], texel_m: float = 0.0015, pad: int = 4):
     vertices, faces, uvs, offset = [], [], [], 0
     for part in parts:
         x0, y0 = slot[id(part.material)]
-        uvs.append(np.stack([(x0 + part.uv[:, 0] * inner) / atlas.shape[1],
-                             (y0 + part.uv[:, 1] * inner) / atlas.shape[0]], axis=1))
+        # A part smaller than its material's chart uses the matching corner of the tile, so every
+        # part of one material shows the pattern at the same metric scale.
+        fraction = np.asarray(part.chart_m, float) / chart[id(part.material)]
+        uvs.append(np.stack([(x0 + part.uv[:, 0] * fraction[0] * inner) / atlas.shape[1],
+                             (y0 + part.uv[:, 1] * fraction[1] * inner) / atlas.shape[0]], axis=1))
         vertices.append(part.vertices)
         faces.append(part.faces + offset)
         offset += len(part.vertices)

@@ -32,6 +32,15 @@ class Canvas:
     """Pixels per side."""
 
     @property
+    def texel_m(self) -> float:
+        """The coarser of the two pixel pitches, in metres."""
+        return max(self.width_m, self.height_m) / self.side
+
+    def feature(self, size_m: float) -> float:
+        """``size_m`` widened to at least 3 texels, so a pattern never degenerates into aliasing noise."""
+        return max(float(size_m), 3.0 * self.texel_m)
+
+    @property
     def xy(self) -> tuple[np.ndarray, np.ndarray]:
         """Metric coordinates of pixel centres, [side, side] each; y grows upwards (row 0 is y max)."""
         t = (np.arange(self.side) + 0.5) / self.side
@@ -85,6 +94,9 @@ def fbm(rng: np.random.Generator, canvas: Canvas, feature_m, octaves: int = 3) -
     norm = 0.0
     for octave in range(octaves):
         scale = 2.0**octave
+        if octave > 0 and min(fx, fy) / scale < 2.0 * canvas.texel_m:
+            break  # finer octaves would only alias
+        fx, fy = max(fx, 2.0 * canvas.texel_m), max(fy, 2.0 * canvas.texel_m)
         cx = max(1, round(canvas.width_m * scale / fx))
         cy = max(1, round(canvas.height_m * scale / fy))
         coords = np.stack([x / canvas.width_m * cx, y / canvas.height_m * cy], axis=-1)
@@ -128,10 +140,12 @@ def wood(canvas: Canvas, rng: np.random.Generator, grain_along_y: bool = True) -
     dark = light * rng.uniform(0.45, 0.7)
     x, y = canvas.xy
     across, along = (x, y) if grain_along_y else (y, x)
-    long_feature = (0.02, 0.25) if grain_along_y else (0.25, 0.02)
+    spacing = canvas.feature(rng.uniform(0.003, 0.007))
+    # Rings wobble over a few ring spacings across the grain and tens of centimetres along it.
+    across_m = max(0.02, 5.0 * spacing)
+    long_feature = (across_m, 0.25) if grain_along_y else (0.25, across_m)
     wobble = fbm(rng, canvas, long_feature, octaves=3)
-    spacing = rng.uniform(0.003, 0.007)
-    phase = across / spacing + wobble * rng.uniform(4.0, 10.0)
+    phase = across / spacing + wobble * rng.uniform(2.0, 5.0)
     rings = (0.5 + 0.5 * np.sin(2.0 * np.pi * phase)) ** 3
     fibre_feature = (0.0025, 0.05) if grain_along_y else (0.05, 0.0025)
     fibres = fbm(rng, canvas, fibre_feature, octaves=2)
@@ -220,7 +234,7 @@ def fabric(canvas: Canvas, rng: np.random.Generator, colour=None) -> np.ndarray:
     colour = random_colour(rng) if colour is None else colour
     other = random_colour(rng)
     x, y = canvas.xy
-    pitch = rng.uniform(0.003, 0.005)
+    pitch = canvas.feature(rng.uniform(0.003, 0.005))
     nx = max(1, round(canvas.width_m / pitch))
     ny = max(1, round(canvas.height_m / pitch))
     weave = np.sin(2 * np.pi * x / canvas.width_m * nx) * np.sin(2 * np.pi * y / canvas.height_m * ny)
@@ -275,7 +289,7 @@ def glyphs_mask(canvas: Canvas, rng: np.random.Generator, x0, y0, height_m, n_ch
     text = rng.integers(0, len(alphabet), size=n_chars)
     spaces = rng.random(n_chars) < 0.15
     x, y = canvas.xy
-    dot = height_m / 7.0
+    dot = max(height_m / 7.0, 1.5 * canvas.texel_m)
     gx = np.floor((x - x0) / dot).astype(int)
     gy = np.floor((y - y0) / dot).astype(int)
     char = gx // 6

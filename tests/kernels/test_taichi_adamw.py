@@ -121,3 +121,20 @@ def test_hyper_parameters_are_runtime_and_active_is_validated():
         adamw_step(models, np.ones(3))
     with pytest.raises(ValueError, match="beta1"):
         AdamWConfig(beta1=1.0)
+
+
+def test_one_launch_whatever_the_number_of_objects(monkeypatch):
+    import kernels.taichi.adamw as adamw_module
+
+    launches = []
+    real = adamw_module.build_adamw
+
+    def counting_build(dtype):
+        kernel = real(dtype)
+        return lambda *args: (launches.append(1), kernel(*args))
+
+    monkeypatch.setattr(adamw_module, "build_adamw", counting_build)
+    for capacity in (1, 6):
+        launches.clear()
+        adamw_step(ObjectModels(SPEC, ti.f32, capacity=capacity), np.ones(capacity))
+        assert len(launches) == 1

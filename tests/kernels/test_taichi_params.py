@@ -178,3 +178,5 @@ def test_set_transform_validates_and_zero_grad_clears_every_group():
     models.zero_grad()
     for group in PARAMETER_GROUPS:
         assert not models.array(f"grad_{group}").to_numpy().any()
+    models.set_frozen(1, grids=True, mlps=False)
+    np.testing.assert_array_equal(models.frozen.to_numpy(), [[0, 0], [1, 0]])

@@ -176,12 +176,14 @@ def test_trilinear_reference_interpolates_vertices_and_is_multilinear():
     level = rng.normal(size=n**3)
     vertices = level_vertex_indices(n)
     np.testing.assert_allclose(trilinear_sample_level(level, n, vertices / (n - 1)), level, atol=1e-14)
-    # Along x inside one cell the value is linear between the two vertices.
-    p = np.array([[0.3, 0.5, 0.75]]) / (n - 1) + np.array([[1, 2, 3]]) / (n - 1)
-    lo, hi = level[(3 * n + 2) * n + 1], level[(3 * n + 2) * n + 2]
-    q = p.copy()
-    q[0, 1], q[0, 2] = 2 / (n - 1), 3 / (n - 1)
-    assert trilinear_sample_level(level, n, q)[0] == pytest.approx(0.7 * lo + 0.3 * hi, rel=1e-12)
+    # Along an x edge of a cell the value is the linear blend of its two vertices.
+    point = np.array([[1.3, 2.0, 3.0]]) / (n - 1)
+    left, right = level[(3 * n + 2) * n + 1], level[(3 * n + 2) * n + 2]
+    assert trilinear_sample_level(level, n, point)[0] == pytest.approx(0.7 * left + 0.3 * right, rel=1e-12)
+    # At a cell centre it is the mean of the 8 corners.
+    centre = np.array([[1.5, 2.5, 3.5]]) / (n - 1)
+    corners = [level[((3 + dz) * n + 2 + dy) * n + 1 + dx] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+    assert trilinear_sample_level(level, n, centre)[0] == pytest.approx(np.mean(corners), rel=1e-12)
 
 
 def test_grow_reuses_the_resample_kernels_and_bad_input_is_named():
@@ -198,3 +200,21 @@ def test_grow_reuses_the_resample_kernels_and_bad_input_is_named():
         resample_grids(models, [0], np.zeros((1, 3, 4)), seed=0)
     with pytest.raises(ValueError, match=r"shape \(2, 3, 4\)"):
         resample_grids(models, [0, 1], np.zeros((1, 3, 4)), seed=0)
+
+
+def test_launch_count_does_not_depend_on_the_number_of_objects(monkeypatch):
+    import kernels.taichi.resample as resample_module
+
+    launches = []
+    real = resample_module.build_resample
+
+    def counting_build(spec, dtype):
+        return tuple((lambda kernel: lambda *args: (launches.append(1), kernel(*args)))(k) for k in real(spec, dtype))
+
+    monkeypatch.setattr(resample_module, "build_resample", counting_build)
+    for count in (1, 4):
+        models = random_models(ti.f32, count, seed=0)
+        models.set_transforms(np.arange(count), np.stack([box_transform([0, 0, 0], [1, 1, 1])] * count))
+        launches.clear()
+        resample_grids(models, np.arange(count), np.stack([box_transform([0, 0, 0], [1, 1.5, 1])] * count), seed=0)
+        assert len(launches) == 2

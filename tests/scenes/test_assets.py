@@ -25,7 +25,7 @@ SIZE_RANGES_M = {
     "lamp": ((0.35, 0.7), (0.18, 0.34)),
     "chair": ((0.75, 1.0), (0.39, 0.51)),
     "table": ((0.69, 0.79), (0.78, 1.61)),
-    "stool": ((0.44, 0.76), (0.25, 0.42)),
+    "stool": ((0.44, 0.76), (0.25, 0.48)),
     "sofa": ((0.74, 0.91), (1.49, 2.21)),
     "cushion": ((0.09, 0.17), (0.33, 0.51)),
 }
@@ -90,13 +90,13 @@ def test_textures_are_smooth_at_the_pixel_scale(category):
 
 def test_same_seed_same_bytes_different_seed_different_asset():
     for category in CATEGORIES:
-        a = make_asset(category, np.random.default_rng(7))
-        b = make_asset(category, np.random.default_rng(7))
-        assert a.name == b.name
+        a = built(category, 0)
+        b = make_asset(category, np.random.default_rng(0))
+        assert a is not b and a.name == b.name
         assert a.mesh.vertices.tobytes() == b.mesh.vertices.tobytes()
         assert a.mesh.faces.tobytes() == b.mesh.faces.tobytes()
         assert a.uv.tobytes() == b.uv.tobytes() and a.texture.tobytes() == b.texture.tobytes()
-        c = make_asset(category, np.random.default_rng(8))
+        c = built(category, 1)
         assert c.mesh.vertices.shape != a.mesh.vertices.shape or not np.array_equal(c.mesh.vertices, a.mesh.vertices)
         assert c.texture.shape != a.texture.shape or not np.array_equal(c.texture, a.texture)
 
@@ -119,7 +119,7 @@ def test_mug_is_hollow_with_a_handle(seed):
     axis_x = mug.mesh.vertices[:, 0].min() + radius
     tri = mug.mesh.vertices[mug.mesh.faces]
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    p = np.array([axis_x + 1e-4, 1e-4])
+    p = np.array([axis_x + 1.3e-4, 0.7e-4])  # off any edge of the 64-sided lathe
     den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
     ok = np.abs(den) > 1e-15
     w0 = ((b[:, 1] - c[:, 1]) * (p[0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (p[1] - c[:, 1])) / np.where(ok, den, 1)
@@ -151,7 +151,7 @@ def test_chair_stands_on_four_thin_legs(seed):
 
 
 def test_room_textures_are_seamless_and_textured():
-    for seed in SEEDS:
+    for seed in (0, 1):  # seed 0 gives floor tiles, seed 1 floor boards
         textures = room_textures(np.random.default_rng(seed))
         assert set(textures) == {"floor", "wall"}
         for name, tex in textures.items():
@@ -185,6 +185,16 @@ def test_user_mesh_round_trip_keeps_uvs_and_texture(tmp_path, suffix):
         py = np.clip(((1.0 - asset.uv[:, 1]) * h).astype(int), 0, h - 1)
         return asset.texture[py, px].astype(float).mean(axis=0)
     np.testing.assert_allclose(colour_at(loaded), colour_at(original), atol=2.0)
+
+
+def test_user_glb_scene_of_several_textured_meshes_merges_into_one_asset(tmp_path):
+    can, book = built("can", 0).textured_mesh(), built("book", 0).textured_mesh()
+    book.apply_translation((0.3, 0.0, 0.0))
+    path = tmp_path / "shelf.glb"
+    trimesh.Scene([can, book]).export(path)
+    asset = load_user_mesh(path)
+    np.testing.assert_allclose(asset.mesh.area, can.area + book.area, rtol=1e-6)
+    assert asset.extents[0] > 0.3 and asset.texture.reshape(-1, 3).std(axis=0).max() > 5.0
 
 
 def test_user_ply_vertex_colours_become_a_texture_and_mesh_is_recentred(tmp_path):

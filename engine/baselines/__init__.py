@@ -1,0 +1,1 @@
+"""Baselines the method is compared with: `engine.baselines.tsdf` (object-level TSDF fusion)."""

@@ -1,0 +1,100 @@
+"""Object-level TSDF baseline on the generator's smoke scene (a table with a mug and a bowl)."""
+import numpy as np
+import pytest
+
+from engine.atomic_io import write_json
+from engine.baselines.tsdf import TSDFConfig, TSDFObjectMapper, gt_object_boxes, reconstruct_sequence
+from engine.datasets import open_sequence
+from engine.evaluation.config import EvaluationConfig
+from engine.evaluation.metrics import point_to_surface_distance
+from engine.evaluation.run import evaluate_run, load_mesh
+
+
+@pytest.fixture(scope="session")
+def smoke(tmp_path_factory):
+    """(sequence, mapper after fusing every frame): 24 noiseless 320 x 240 frames."""
+    from scenes.generator import generate_scene
+
+    root = tmp_path_factory.mktemp("smoke")
+    generated = generate_scene("smoke", root, frames=24, seed=0, width=320, height=240, progress=False)
+    sequence = open_sequence(generated.sequence_dirs[0])
+    return sequence, reconstruct_sequence(sequence, TSDFConfig())
+
+
+@pytest.fixture(scope="session")
+def smoke_metrics(smoke, tmp_path_factory):
+    sequence, mapper = smoke
+    run = tmp_path_factory.mktemp("tsdf_run")
+    (run / "meshes").mkdir()
+    for instance_id, mesh in mapper.meshes().items():
+        mesh.export(run / "meshes" / f"obj_{instance_id}.ply")
+    mapper.scene_mesh().export(run / "scene.ply")
+    write_json(run / "config.json", {"dataset": {"path": str(sequence.path)}, "method": "tsdf", "seed": 0})
+    return evaluate_run(run, sequence.path, EvaluationConfig(object_density_per_m2=5e4, evaluate_scene=False))
+
+
+def test_every_object_is_reconstructed_accurately_on_seen_parts(smoke_metrics):
+    # Exact depth and masks: what remains is the marching-cubes interpolation on 5 mm voxels
+    # and the ~5 mm pixel footprint at 1-2 m (320 px, fx ~ 230). Half a voxel on average is the
+    # bound; a pose-convention or masking error shifts surfaces by centimetres.
+    objects = smoke_metrics["objects"]
+    assert set(objects) == {"1", "2", "3"} and all(o["reconstructed"] for o in objects.values())
+    for entry in objects.values():
+        seen = entry["surface"]["seen"]
+        assert seen["acc_cm"] < 0.4, entry["name"]
+        assert seen["comp_cm"] < 1.0 and seen["cr_5cm_pct"] > 95.0, entry["name"]
+    assert smoke_metrics["object_mean"]["surface"]["seen"]["acc_cm"] < 0.3
+
+
+def test_frame_times_are_recorded_per_frame(smoke):
+    sequence, mapper = smoke
+    assert len(mapper.frame_times_s) == len(sequence) == mapper.frames_integrated
+    assert all(t > 0 for t in mapper.frame_times_s)
+
+
+def test_meshes_stay_in_the_known_boxes_and_carry_the_object_colours(smoke):
+    sequence, mapper = smoke
+    boxes = gt_object_boxes(sequence.objects, margin_m=mapper.config.box_margin_m)
+    frames = [sequence[i] for i in range(0, len(sequence), 4)]
+    for instance_id, mesh in mapper.meshes().items():
+        low, high = boxes[instance_id]
+        assert np.all(mesh.vertices >= low - 1e-9) and np.all(mesh.vertices <= high + 1e-9)
+        colours = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0
+        pixels = np.concatenate([f.rgb[f.instance == instance_id] for f in frames])
+        fused, seen = colours.mean(axis=0), pixels.mean(axis=0)
+        # per-area mean of the mesh vs per-pixel mean of the images weigh shading differently (table
+        # legs vs top), so compare hue exactly and brightness loosely; swapped channels or a wrong
+        # scale fail both
+        np.testing.assert_allclose(fused / fused.sum(), seen / seen.sum(), atol=0.03)
+        assert 0.7 < fused.sum() / seen.sum() < 1.3
+
+
+def test_background_holds_no_object(smoke):
+    sequence, mapper = smoke
+    background = mapper.scene_mesh()
+    assert background is not None and len(background.faces) > 100
+    for info in sequence.objects[1:]:  # mug and bowl (the table top touches nothing else)
+        gt = load_mesh(info.mesh, info.name)
+        near = point_to_surface_distance(gt, background.vertices) < 0.01
+        assert near.mean() < 0.01, info.name
+
+
+def test_known_extent_crops_what_lies_outside(smoke):
+    sequence, _ = smoke
+    table = next(o for o in sequence.objects if o.category == "table")
+    low, high = gt_object_boxes([table])[table.instance_id]
+    top_half = (np.array([low[0], low[1], (low[2] + high[2]) / 2]), high)
+    config = TSDFConfig(integrate_background=False, box_margin_m=0.0)
+    mapper = TSDFObjectMapper(config, {table.instance_id: top_half})
+    for position in range(0, len(sequence), 3):
+        mapper.step(sequence[position])
+    mesh = mapper.meshes()[table.instance_id]
+    assert mesh.vertices[:, 2].min() >= top_half[0][2] - 1e-9
+    assert mapper.scene_mesh() is None
+
+
+def test_config_and_boxes_are_validated():
+    with pytest.raises(ValueError, match="object_voxel_m"):
+        TSDFConfig(object_voxel_m=0.0)
+    with pytest.raises(ValueError, match="instance 4"):
+        TSDFObjectMapper(TSDFConfig(), {4: (np.ones(3), np.zeros(3))})

@@ -1,0 +1,115 @@
+"""Forward numerics of the neural-field kernels vs the float64 numpy reference: embedding, MLPs
+(through point queries), compositing, losses and per-object loss terms, in f64 and f32."""
+import numpy as np
+import pytest
+import taichi as ti
+
+from neural_field_cases import SPEC, make_case, relative_error, rounded, run_train_step, upload
+from kernels.reference import encoding, training
+from kernels.reference.losses import LossConfig
+from kernels.taichi.neural_field import as_ndarray, build_kernels
+
+TOLERANCE = {ti.f64: 1e-5, ti.f32: 1e-3}
+DTYPES = [pytest.param(ti.f64, id="f64"), pytest.param(ti.f32, id="f32")]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_embedding_matches_reference_including_vertices_and_faces(dtype):
+    rng = np.random.default_rng(1)
+    grid = rng.normal(size=(2, SPEC.grid_size))
+    points = [rng.uniform(0.0, 1.0, size=(300, 3))]
+    for n in SPEC.resolutions:  # points on cell borders (vertex coordinates) of every level
+        points.append(rng.integers(0, n, size=(40, 3)) / (n - 1))
+    points.append(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 0.3, 0.0], [0.5, 1.0, 0.25]]))
+    points = np.concatenate(points)
+    index = rng.integers(0, 2, size=len(points)).astype(np.int32)
+    kernels = build_kernels(SPEC, dtype)
+    host = rounded({"grid": grid, "points": points}, dtype)
+    out = kernels.embed(as_ndarray(host["grid"], dtype), as_ndarray(host["points"], dtype),
+                        as_ndarray(index, ti.i32)).to_numpy()
+    expected = np.stack([encoding.embedding(SPEC, host["grid"][k], host["points"][i:i + 1])[0]
+                         for i, k in enumerate(index)])
+    assert relative_error(out, expected) < TOLERANCE[dtype]
+    # the vertex value itself comes back at a vertex (guards a wrong corner order or stride)
+    n, offset = SPEC.resolutions[1], SPEC.level_offsets[1]
+    vertex = np.array([[3, 7, 11]])
+    value = host["grid"][0][offset + (11 * n + 7) * n + 3]
+    assert encoding.embedding(SPEC, host["grid"][0], vertex / (n - 1))[0, 1] == pytest.approx(value, abs=1e-12)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("points_are_world", [False, True])
+def test_query_matches_reference(dtype, points_are_world):
+    params, _, _ = make_case(seed=2, capacity=3, slots=[0, 1], rays=4)
+    rng = np.random.default_rng(3)
+    if points_are_world:
+        points = rng.uniform(-0.8, 0.8, size=(400, 3))
+    else:
+        points = rng.uniform(-0.1, 1.1, size=(400, 3))
+    index = rng.integers(0, 3, size=len(points)).astype(np.int32)
+    host = rounded({**params, "points": points}, dtype)
+    kernels = build_kernels(SPEC, dtype)
+    device = upload(host, dtype)
+    occupancy, rgb = kernels.query(*(device[name] for name in
+                                     ("grid_shape", "grid_color", "mlp_geometry", "mlp_color", "world_to_cube")),
+                                   device["points"], as_ndarray(index, ti.i32), points_are_world)
+    expected_occupancy, expected_rgb = training.query(SPEC, host, host["points"], index, points_are_world)
+    assert 0.2 < np.mean(expected_occupancy > 0) < 0.95  # both inside and outside points exercised
+    assert relative_error(occupancy.to_numpy(), expected_occupancy) < TOLERANCE[dtype]
+    assert relative_error(rgb.to_numpy(), expected_rgb) < TOLERANCE[dtype]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_train_step_forward_matches_reference(dtype):
+    # 3 batch entries on params rows 2, 0, 2 of a capacity-4 container: slots map, shared row
+    params, slots, rays = make_case(seed=4, capacity=4, slots=[2, 0, 2], rays=40)
+    config = LossConfig(color_weight=4.0, mask_weight=7.0, depth_variance_epsilon=3e-4)
+    params, rays = rounded(params, dtype), rounded(rays, dtype)
+    kernels = build_kernels(SPEC, dtype)
+    terms, rendered, _, _ = run_train_step(kernels, params, slots, rays, config)
+    expected_terms, expected, _ = training.training_step(SPEC, params, slots, rays, config, with_gradients=False)
+    live = rays["ray_weight"] > 0
+    assert (~live).any() and live.any()
+    x_cube = training.to_cube(params["world_to_cube"][2],
+                              (rays["ray_origin"][0][:, None] + rays["sample_t"][0][..., None]
+                               * rays["ray_dir"][0][:, None]).reshape(-1, 3))
+    inside = encoding.inside_unit_cube(x_cube)
+    assert 0.1 < inside.mean() < 0.9  # samples both inside and outside the box
+    for name in ("rgb", "depth", "mask", "variance"):
+        assert relative_error(rendered[name][live], expected[name][live]) < TOLERANCE[dtype], name
+        assert np.all(rendered[name][~live] == 0.0)  # padding rays are skipped entirely
+    assert relative_error(terms, expected_terms) < TOLERANCE[dtype]
+    np.testing.assert_allclose(terms[:, 3], terms[:, 0] + 4.0 * terms[:, 1] + 7.0 * terms[:, 2],
+                               rtol=TOLERANCE[dtype])
+
+
+def test_object_without_rays_has_zero_terms_and_gradients():
+    params, slots, rays = make_case(seed=5, capacity=2, slots=[0, 1], rays=16, faces=False)
+    rays["ray_weight"][1] = 0.0
+    kernels = build_kernels(SPEC, ti.f64)
+    terms, _, grads, _ = run_train_step(kernels, params, slots, rays, LossConfig())
+    assert np.all(terms[1] == 0.0) and np.all(terms[0] > 0.0)
+    for name, grad in grads.items():
+        assert np.all(grad[1] == 0.0) and np.any(grad[0] != 0.0), name
+
+
+def test_wrong_sample_count_is_a_clear_error():
+    params, slots, rays = make_case(seed=6, capacity=1, slots=[0], rays=4, faces=False)
+    rays["sample_t"] = rays["sample_t"][:, :, :5]
+    with pytest.raises(ValueError, match="samples_per_ray"):
+        run_train_step(build_kernels(SPEC, ti.f64), params, slots, rays, LossConfig())
+
+
+def test_bad_inputs_are_clear_errors():
+    params, slots, rays = make_case(seed=7, capacity=2, slots=[0, 1], rays=4, faces=False)
+    kernels = build_kernels(SPEC, ti.f64)
+    with pytest.raises(ValueError, match="slots must index params rows"):
+        run_train_step(kernels, params, np.array([0, 2], np.int32), rays, LossConfig())
+    bad = dict(rays)
+    bad["target_depth"] = bad["target_depth"][:, :3]
+    with pytest.raises(ValueError, match="target_depth must have shape"):
+        run_train_step(kernels, params, slots, bad, LossConfig())
+    with pytest.raises(ValueError, match="must be a f64 ndarray"):
+        run_train_step(kernels, {**params}, slots, rays, LossConfig(), grads={
+            name: as_ndarray(np.zeros_like(params[name]), ti.f32) for name in
+            ("grid_shape", "grid_color", "mlp_geometry", "mlp_color")})

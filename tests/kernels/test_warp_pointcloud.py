@@ -1,0 +1,259 @@
+"""ObjectClouds (Warp) against its numpy twin, the box growth rule, and the smoke scene."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from kernels.reference.boxes import grow_boxes
+from kernels.reference.pointcloud import ObjectCloudConfig, ReferenceObjectClouds
+from kernels.warp.pointcloud import ObjectClouds
+from kernels.warp.runtime import device
+from tests.kernels.warp_scene import backends, load_mesh, load_smoke, mesh_distance
+
+INTRINSICS = dict(fx=60.0, fy=62.0, cx=31.5, cy=23.5)
+
+
+def random_pose(rng, scale=0.05):
+    angle = rng.normal(size=3) * scale
+    skew = np.array([[0, -angle[2], angle[1]], [angle[2], 0, -angle[0]], [-angle[1], angle[0], 0]])
+    u, _, vt = np.linalg.svd(np.eye(3) + skew)
+    pose = np.eye(4)
+    pose[:3, :3] = u @ vt
+    pose[:3, 3] = rng.normal(size=3) * scale
+    return pose
+
+
+def random_frame(rng, shape=(48, 64), ids=(3, 7, 9, 40)):
+    """Depth on a bumpy surface with holes, rectangles of object ids plus salt-noise ids."""
+    height, width = shape
+    v, u = np.mgrid[0:height, 0:width]
+    depth = 1.0 + 0.2 * np.sin(u / 7.0 + rng.uniform(0, 6)) * np.cos(v / 5.0) + 0.05 * rng.random(shape)
+    depth[rng.random(shape) < 0.05] = 0.0
+    instance = np.zeros(shape, np.int32)
+    for instance_id in ids:
+        top, left = rng.integers(0, height - 12), rng.integers(0, width - 12)
+        instance[top: top + rng.integers(10, 25), left: left + rng.integers(10, 25)] = instance_id
+    instance[rng.random(shape) < 0.01] = 11
+    return depth.astype(np.float32), instance
+
+
+def assert_same(warp_clouds: ObjectClouds, reference: ReferenceObjectClouds):
+    np.testing.assert_array_equal(warp_clouds.instance_ids, reference.instance_ids)
+    for instance_id in reference.instance_ids:
+        ours, expected = warp_clouds.cloud(instance_id), reference.cloud(instance_id)
+        assert ours.voxel_size == expected.voxel_size
+        np.testing.assert_array_equal(ours.keys, expected.keys)
+        for name in ("observations", "frames", "neighbours", "accepted"):
+            np.testing.assert_array_equal(getattr(ours, name), getattr(expected, name), err_msg=name)
+        np.testing.assert_allclose(ours.points, expected.points, rtol=0, atol=1e-12)
+    ours, expected = warp_clouds.boxes(), reference.boxes()
+    np.testing.assert_array_equal(ours.has_box, expected.has_box)
+    np.testing.assert_allclose(ours.lower, expected.lower, atol=1e-12)
+    np.testing.assert_allclose(ours.upper, expected.upper, atol=1e-12)
+
+
+def assert_same_report(ours, expected):
+    assert ours.frame == expected.frame and ours.pixel_counts == expected.pixel_counts
+    for name in ("counted", "grew", "new_boxes", "coarsened"):
+        np.testing.assert_array_equal(getattr(ours, name), getattr(expected, name), err_msg=name)
+
+
+@pytest.mark.parametrize("backend", backends())
+@pytest.mark.parametrize("config", [
+    ObjectCloudConfig(voxel_size=0.02, max_voxels=64, min_mask_pixels=100),
+    ObjectCloudConfig(voxel_size=0.005, max_voxels=4096, min_mask_pixels=50, min_frames=1, min_neighbours=3),
+])
+def test_matches_reference_on_random_frames(backend, config):
+    rng = np.random.default_rng(1)
+    clouds = ObjectClouds(config, device(backend), initial_objects=2)  # forces slot growth
+    reference = ReferenceObjectClouds(config)
+    coarsened = 0
+    for _ in range(5):
+        depth, instance = random_frame(rng)
+        pose = random_pose(rng)
+        report = clouds.integrate(depth, instance, INTRINSICS, pose)
+        assert_same_report(report, reference.integrate(depth, instance, INTRINSICS, pose))
+        coarsened += len(report.coarsened)
+    assert_same(clouds, reference)
+    assert len(clouds.instance_ids) >= 3
+    if config.max_voxels == 64:
+        assert coarsened > 0  # the bound was exercised
+        assert all(len(clouds.cloud(i).keys) <= 64 for i in clouds.instance_ids)
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_rotated_object_frame_matches_reference(backend):
+    rng = np.random.default_rng(2)
+    config = ObjectCloudConfig(voxel_size=0.01, max_voxels=512)
+    clouds, reference = ObjectClouds(config, device(backend)), ReferenceObjectClouds(config)
+    frames = [(random_frame(rng), random_pose(rng)) for _ in range(3)]
+    for (depth, instance), pose in frames[:2]:
+        clouds.integrate(depth, instance, INTRINSICS, pose)
+        reference.integrate(depth, instance, INTRINSICS, pose)
+    rotation = random_pose(rng, 0.5)[:3, :3]
+    instance_id = int(reference.instance_ids[0])
+    for target in (clouds, reference):
+        target.set_object_frame(instance_id, rotation, np.array([0.1, -0.2, 0.3]))
+    (depth, instance), pose = frames[2]
+    assert_same_report(clouds.integrate(depth, instance, INTRINSICS, pose),
+                       reference.integrate(depth, instance, INTRINSICS, pose))
+    assert_same(clouds, reference)
+    boxes = clouds.boxes()
+    slot = list(boxes.instance_ids).index(instance_id)
+    np.testing.assert_allclose(boxes.rotation[slot], rotation)
+    cloud = clouds.cloud(instance_id)
+    local = cloud.points[cloud.accepted] @ rotation.T + np.array([0.1, -0.2, 0.3])
+    assert np.all(local >= boxes.lower[slot]) and np.all(local <= boxes.upper[slot])
+
+
+def test_growth_rule_margin_and_no_regrowth():
+    nan = [np.nan] * 3
+    box_lower = np.array([[0.0, 0.0, 0.0], [-0.05, -0.05, -0.05], nan])
+    box_upper = np.array([[1.0, 1.0, 1.0], [1.05, 1.05, 1.05], nan])
+    tight_lower = np.array([[0.1, 0.1, 0.1], [0.0, 0.0, 0.0], nan])
+    tight_upper = np.array([[0.9, 0.9, 0.9], [1.0, 1.0, 1.0], nan])
+    update = grow_boxes(
+        box_lower, box_upper, tight_lower, tight_upper, np.array([True, True, False]),
+        np.array([[0.2, 0.2, 0.2], [0.5, 0.5, 0.5], [0.0, 0.0, 0.0]]),
+        np.array([[0.8, 0.8, 0.8], [2.0, 0.5, 0.5], [1.0, 2.0, 0.0]]),
+        np.array([True, True, True]), np.array([0.01, 0.0, 0.0]), 0.10,
+    )
+    np.testing.assert_array_equal(update.grew, [False, True, True])
+    np.testing.assert_allclose(update.lower[0], box_lower[0])  # inside: nothing changes
+    np.testing.assert_allclose(update.upper[0], box_upper[0])
+    np.testing.assert_allclose(update.tight_lower[0], tight_lower[0])
+    # Union of the tight box [0, 1]^3 with [0.5, 2] x ..: [0, 2] x [0, 1]^2, plus 5 % of it per side,
+    # not 5 % on top of the previous margin.
+    np.testing.assert_allclose(update.tight_upper[1], [2.0, 1.0, 1.0])
+    np.testing.assert_allclose(update.lower[1], [-0.1, -0.05, -0.05])
+    np.testing.assert_allclose(update.upper[1], [2.1, 1.05, 1.05])
+    np.testing.assert_allclose(update.lower[2], [-0.05, -0.1, 0.0])  # a flat first box
+    np.testing.assert_allclose(update.upper[2], [1.05, 2.1, 0.0])
+
+
+def plane_frame(instance_pixels: int, shape=(48, 64)):
+    depth = np.full(shape, 1.0, np.float32)
+    instance = np.zeros(shape, np.int32)
+    instance.reshape(-1)[:instance_pixels] = 5
+    return depth, instance
+
+
+def test_frame_counts_only_with_enough_mask_pixels():
+    clouds = ObjectClouds(ObjectCloudConfig(min_mask_pixels=100), device("cpu"))
+    report = clouds.integrate(*plane_frame(99), INTRINSICS, np.eye(4))
+    assert report.pixel_counts == {5: 99} and len(report.counted) == 0 and len(clouds.instance_ids) == 0
+    report = clouds.integrate(*plane_frame(100), INTRINSICS, np.eye(4))
+    np.testing.assert_array_equal(report.counted, [5])
+    assert len(report.grew) == 0  # single-frame voxels are not accepted yet
+    report = clouds.integrate(*plane_frame(100), INTRINSICS, np.eye(4))
+    np.testing.assert_array_equal(report.grew, [5])
+    np.testing.assert_array_equal(report.new_boxes, [5])
+    report = clouds.integrate(*plane_frame(100), INTRINSICS, np.eye(4))
+    assert len(report.grew) == 0  # same points again: inside the box, no growth
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(depth=np.zeros((4, 4, 1), np.float32)), "depth"),
+    (dict(depth=np.full((48, 64), np.nan, np.float32)), "depth"),
+    (dict(depth=np.zeros((48, 64), np.uint16)), "depth"),
+    (dict(instance=np.zeros((48, 63), np.int32)), "instance"),
+    (dict(instance=np.full((48, 64), -1, np.int32)), "instance"),
+    (dict(T_wc=np.eye(3)), "T_wc"),
+    (dict(T_wc=np.diag([1.0, 2.0, 1.0, 1.0])), "T_wc"),
+    (dict(intrinsics=dict(fx=1.0, fy=1.0, cx=0.0)), "intrinsics"),
+])
+def test_bad_input_names_the_field(bad, message):
+    depth, instance = plane_frame(200)
+    arguments = dict(depth=depth, instance=instance, intrinsics=INTRINSICS, T_wc=np.eye(4)) | bad
+    with pytest.raises(ValueError, match=message):
+        ObjectClouds(ObjectCloudConfig(), device("cpu")).integrate(**arguments)
+
+
+def test_far_points_are_a_clear_error():
+    depth, instance = plane_frame(200)
+    pose = np.eye(4)
+    pose[0, 3] = 1e5  # 100 km: beyond the voxel key range at 1 cm
+    clouds = ObjectClouds(ObjectCloudConfig(), device("cpu"))
+    clouds.integrate(depth, instance, INTRINSICS, np.eye(4))
+    before = clouds.cloud(5)
+    with pytest.raises(ValueError, match="frame 1"):
+        clouds.integrate(depth, instance, INTRINSICS, pose)
+    after = clouds.cloud(5)  # the failed frame left nothing behind
+    np.testing.assert_array_equal(after.keys, before.keys)
+    np.testing.assert_array_equal(after.observations, before.observations)
+    clouds.integrate(depth, instance, INTRINSICS, np.eye(4))
+    np.testing.assert_array_equal(clouds.cloud(5).observations, 2 * before.observations)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    return load_smoke(tmp_path_factory)
+
+
+def integrate_all(frames, config, backend="cpu", noisy=None):
+    clouds = ObjectClouds(config, device(backend))
+    for frame in frames:
+        instance = frame.instance if noisy is None else noisy(frame.instance)
+        clouds.integrate(frame.depth, instance, frame.intrinsics, frame.T_wc)
+    return clouds
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_smoke_cloud_lies_on_gt_mesh(smoke, backend):
+    frames, objects = smoke
+    clouds = integrate_all(frames, ObjectCloudConfig(), backend)
+    boxes = clouds.boxes()
+    assert set(clouds.instance_ids) == {obj.instance_id for obj in objects}
+    for obj in objects:
+        cloud = clouds.cloud(obj.instance_id)
+        distance = mesh_distance(load_mesh(obj.mesh), cloud.points)
+        # Voxel means of surface points lie on the surface up to its curvature within one voxel.
+        assert np.percentile(distance, 99) < 0.2 * cloud.voxel_size, obj.category
+        slot = list(boxes.instance_ids).index(obj.instance_id)
+        assert boxes.has_box[slot]
+        accepted = cloud.points[cloud.accepted]
+        assert np.all(accepted >= boxes.lower[slot]) and np.all(accepted <= boxes.upper[slot])
+
+
+def box_escape(clouds, objects):
+    """Largest distance (metres) by which a box pokes out of its GT mesh bounds (+ 15 % margin)."""
+    boxes = clouds.boxes()
+    worst = 0.0
+    for obj in objects:
+        if obj.instance_id not in boxes.instance_ids:
+            continue
+        slot = list(boxes.instance_ids).index(obj.instance_id)
+        if not boxes.has_box[slot]:
+            continue
+        vertices = np.asarray(load_mesh(obj.mesh).vertices)
+        low, high = vertices.min(axis=0), vertices.max(axis=0)
+        allowance = 0.15 * (high - low) + 0.02
+        worst = max(worst, float(np.max(np.maximum(low - allowance - boxes.lower[slot],
+                                                   boxes.upper[slot] - high - allowance))))
+    return worst
+
+
+@pytest.mark.parametrize("noise_name", ["blobs", "realistic", "dilated"])
+def test_mask_noise_does_not_grow_boxes(smoke, noise_name):
+    """The generator's mask noise (scenes.noise): spurious blobs (rejected by the seen-in-2-frames
+    and component rules), boundary flips and dilated masks (rejected by the own-edge pixel rule)."""
+    from scenes.noise import NoiseConfig, apply_mask_noise
+
+    noise = {"blobs": NoiseConfig(blob_rate=4.0, blob_radius_px=(3, 12)),
+             "realistic": dataclasses.replace(NoiseConfig.realistic(), blob_rate=2.0),
+             "dilated": NoiseConfig(mask_morph_px=2)}[noise_name]
+    frames, objects = smoke
+    ids = np.array([obj.instance_id for obj in objects if obj.category != "table"])
+
+    def noisy_factory():
+        rng = np.random.default_rng(5)
+        return lambda instance: apply_mask_noise(instance, noise, rng, ids)
+
+    robust = integrate_all(frames, ObjectCloudConfig(), noisy=noisy_factory())
+    naive_config = dataclasses.replace(ObjectCloudConfig(), min_frames=1, min_neighbours=0, min_component_fraction=0,
+                                       edge_window=0)
+    naive = integrate_all(frames, naive_config, noisy=noisy_factory())
+    assert box_escape(naive, objects) > 0.1  # the noise really does corrupt unprotected boxes
+    assert box_escape(robust, objects) <= 0.0
