@@ -199,11 +199,13 @@ class MapperConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # Reduced settings for the 2-core CPU demo; every other value stays the paper's.
+    # Reduced settings for the 2-core CPU demo. Fewer rays and steps per frame, so the learning
+    # rates are raised (x4 grids, x6 MLPs) to converge in the frames a short demo has; every other
+    # value stays the paper's.
     "fast": {
         "sampling": {"rays_per_object": 1024, "keyframes_per_step": 4},
         "keyframes": {"object_interval": 10, "background_interval": 20},
-        "optim": {"steps_per_frame": 2},
+        "optim": {"steps_per_frame": 2, "grid_lr": 0.02, "mlp_lr": 0.002},
         "background": {"rays": 1024, "grid_base_resolution": 16, "grid_levels": 3},
         "meshing": {"voxel_size_m": 0.01},
     },

@@ -232,6 +232,7 @@ def _render_sequence(sequence_dir: Path, index: int, spec: SceneSpec, objects: l
                 bar.update(1)
         for future in pending:
             future.result()
+    _remove_stale_frames(sequence_dir, config.frames)
     files.write_text(sequence_dir / "traj_w_c.txt", "".join(format_pose_line(T) + "\n" for T in poses))
     _write_manifest(sequence_dir, spec, objects, config, classes, instance_class, K, mesh_dir, moved, preset_label,
                     variant)
@@ -257,6 +258,18 @@ def _frame_images(renderer, T_wc, config, K, index, i, geom_to_instance, geom_to
 def depth_to_png(depth: np.ndarray) -> np.ndarray:
     """Metres (0 = invalid) -> uint16 millimetres, rounded; beyond 65.535 m saturates."""
     return np.clip(np.round(depth.astype(np.float64) * DEPTH_SCALE), 0, 65535).astype(np.uint16)
+
+
+FRAME_KINDS = ("rgb", "depth", "semantic_instance", "semantic_class")
+
+
+def _remove_stale_frames(sequence_dir: Path, frames: int) -> None:
+    """Delete `<kind>_<i>.png` with i >= frames left by an earlier, longer run into the same folder."""
+    for kind in FRAME_KINDS:
+        for path in (sequence_dir / kind).glob(f"{kind}_*.png"):
+            index = path.stem[len(kind) + 1:]
+            if index.isdigit() and int(index) >= frames:
+                path.unlink()
 
 
 def _write_frame(sequence_dir: Path, i: int, rgb, depth_mm, instance, semantic) -> None:

@@ -20,6 +20,8 @@ WALL_MARGIN = 0.02
 """Gap kept between objects and walls, metres."""
 SUPPORT_MARGIN = 0.01
 """Gap kept between an object's footprint and the edge of its support's top, metres."""
+UNEVEN_SUPPORT = 0.03
+"""An object only stands where its support's surface under its footprint varies by less than this, metres."""
 OVERLAP_TOLERANCE = 1e-4
 """z intervals overlapping by less than this (metres) count as touching, not overlapping."""
 
@@ -118,15 +120,16 @@ class Support:
     def contains(self, corners_local: np.ndarray) -> bool:
         return bool(np.all(corners_local >= self.lo + SUPPORT_MARGIN) and np.all(corners_local <= self.hi - SUPPORT_MARGIN))
 
-    def height_under(self, points_xy: np.ndarray) -> float:
-        """Highest support surface below any of `points_xy` (support frame), metres."""
+    def heights_under(self, points_xy: np.ndarray) -> np.ndarray:
+        """Top support surface height above each of `points_xy` (support frame), metres."""
         if self.mesh is None:
-            return 0.0
-        return surface_height(self.mesh, points_xy)
+            return np.zeros(len(points_xy))
+        return surface_heights(self.mesh, points_xy)
 
 
-def surface_height(mesh, points_xy: np.ndarray) -> float:
-    """Max z over the triangles of `mesh` that lie vertically above/below any of `points_xy` [N, 2]."""
+def surface_heights(mesh, points_xy: np.ndarray) -> np.ndarray:
+    """Per point of `points_xy` [N, 2], the max z of the triangles of `mesh` vertically above/below it
+    (the bounding-box top where none is)."""
     triangles = np.asarray(mesh.triangles)  # [F, 3, 3]
     a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
     v0, v1 = (b - a)[:, :2], (c - a)[:, :2]
@@ -139,9 +142,8 @@ def surface_height(mesh, points_xy: np.ndarray) -> float:
     gamma = (v0[:, 0] * p[..., 1] - v0[:, 1] * p[..., 0]) / det
     inside = (beta >= -1e-9) & (gamma >= -1e-9) & (beta + gamma <= 1 + 1e-9)
     z = a[None, :, 2] + beta * dz1 + gamma * dz2
-    if not inside.any():  # footprint over a hole: stand on the top of the bounding box
-        return float(mesh.bounds[1, 2])
-    return float(np.max(np.where(inside, z, -np.inf)))
+    heights = np.max(np.where(inside, z, -np.inf), axis=1)
+    return np.where(np.isfinite(heights), heights, float(mesh.bounds[1, 2]))
 
 
 def floor_support(spec: SceneSpec) -> Support:
@@ -227,7 +229,12 @@ def place(obj: SceneObject, spec: SceneSpec, others: list[SceneObject], rng: np.
                                  f"its support {obj.spec.on!r}")
     last_problem = "no free spot"
     for _ in range(1 if fixed_xy else PLACEMENT_TRIES):
-        yaw = math.radians(obj.spec.yaw_deg) if obj.spec.yaw_deg is not None and avoid is None else rng.uniform(-math.pi, math.pi)
+        if obj.spec.yaw_deg is not None and avoid is None:
+            yaw = math.radians(obj.spec.yaw_deg)
+        elif support.mesh is not None and rng.random() < 0.5:  # roughly square to the support: fits more often
+            yaw = rng.integers(0, 4) * math.pi / 2 + rng.normal(0.0, math.radians(8.0))
+        else:
+            yaw = rng.uniform(-math.pi, math.pi)
         xy = np.array(obj.spec.position[:2]) if fixed_xy else rng.uniform(region_lo, region_hi)
         corners = footprint @ rotation_z(yaw)[:2, :2].T + xy
         if not support.contains(corners):
@@ -235,7 +242,11 @@ def place(obj: SceneObject, spec: SceneSpec, others: list[SceneObject], rng: np.
             continue
         samples = np.stack(np.meshgrid(np.linspace(0, 1, 7), np.linspace(0, 1, 7)), -1).reshape(-1, 2)
         local_points = (bounds[0, :2] + samples * (bounds[1, :2] - bounds[0, :2])) @ rotation_z(yaw)[:2, :2].T + xy
-        height = support.height_under(np.concatenate([local_points, corners]))
+        heights = support.heights_under(np.concatenate([local_points, corners]))
+        if np.ptp(heights) > UNEVEN_SUPPORT:
+            last_problem = f"the surface of {obj.spec.on!r} under it is not flat (a backrest, an armrest?)"
+            continue
+        height = float(heights.max())
         T = support.T_world_support @ pose(np.array([xy[0], xy[1], height]), yaw)
         if avoid is not None and np.linalg.norm(T[:2, 3] - avoid[:2]) < min_shift:
             last_problem = "no spot far enough from its old position"

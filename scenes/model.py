@@ -107,10 +107,11 @@ def build_model(spec: SceneSpec, objects: list[SceneObject], room_textures: dict
     s.worldbody.add_light(name="ceiling", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
                           pos=[0.3 * sx, -0.2 * sy, h], dir=[-0.3, 0.25, -1.0], diffuse=[0.5, 0.5, 0.47],
                           specular=[0.1, 0.1, 0.1], ambient=[0.0, 0.0, 0.0], castshadow=config.shadows)
-    # ambient sits on the unshadowed light: MuJoCo's shadow test also removes the shadowing light's ambient
-    s.worldbody.add_light(name="fill", type=mujoco.mjtLightType.mjLIGHT_POINT, pos=[-0.3 * sx, 0.3 * sy, 0.9 * h],
-                          dir=[0, 0, -1], diffuse=[0.3, 0.29, 0.27], specular=[0.0, 0.0, 0.0], ambient=[0.42, 0.42, 0.44],
-                          attenuation=[1.0, 0.0, 0.0], castshadow=False)
+    # a directional fill light carries the ambient term: spot/point lights scale their ambient by the
+    # cone and a shadowing light loses its ambient in shadow (fixed-function OpenGL), both giving black
+    s.worldbody.add_light(name="fill", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, pos=[-0.3 * sx, 0.3 * sy, h],
+                          dir=[0.35, -0.3, -0.8], diffuse=[0.22, 0.21, 0.2], specular=[0.0, 0.0, 0.0],
+                          ambient=[0.4, 0.4, 0.42], castshadow=False)
     s.worldbody.add_camera(name="render", fovy=config.fovy_deg)
 
     for obj in objects:

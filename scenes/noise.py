@@ -96,11 +96,13 @@ def erode(mask: np.ndarray, radius: int) -> np.ndarray:
 
 def edge_band(depth: np.ndarray, threshold: float, width: int) -> np.ndarray:
     """Valid pixels within `width` px of a relative depth jump > threshold or of missing depth."""
+    depth = depth.astype(np.float64)
     valid = depth > 0
     jump = np.zeros_like(valid)
     for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-        neighbour = _shift(depth, dy, dx, 0.0)
-        jump |= valid & ((neighbour <= 0) | (np.abs(neighbour - depth) > threshold * depth))
+        neighbour = _shift(depth, dy, dx, np.nan)  # beyond the image border: no neighbour, no edge
+        with np.errstate(invalid="ignore"):
+            jump |= valid & ((neighbour <= 0) | (np.abs(neighbour - depth) > threshold * depth))
     return dilate(jump, width - 1) & valid
 
 
@@ -148,7 +150,8 @@ def apply_mask_noise(instance: np.ndarray, config: NoiseConfig, rng: np.random.G
         flip = rng.random(instance.shape) < config.mask_boundary_flip
         for index, (dy, dx) in enumerate(directions):
             neighbour = _shift(instance, dy, dx, 0)
-            take = flip & (choice == index) & (neighbour != instance)
+            has_neighbour = _shift(np.ones(instance.shape, bool), dy, dx, False)  # not across the border
+            take = flip & (choice == index) & has_neighbour & (neighbour != instance)
             out[take] = neighbour[take]
     if config.mask_morph_px > 0:
         for label in np.unique(out):

@@ -165,14 +165,18 @@ def _focus(extent: SceneExtent) -> tuple[np.ndarray, float]:
 
 def _orbit(extent, frames, fps, config, rng):
     centre, spread = _focus(extent)
-    limit = min(extent.room_size) / 2 - config.clearance
-    radius = config.orbit_radius or min(max(spread + 1.0, 1.2), limit)
-    radius = min(radius, limit + config.clearance / 2)
+    half = np.array(extent.room_size) / 2
+    limit = float(np.min(half - np.abs(centre[:2]))) - config.clearance  # circle must stay inside the walls
+    if limit < 0.6:  # objects crowd a wall: circle the room centre instead
+        centre = np.array([0.0, 0.0, centre[2]])
+        limit = float(np.min(half)) - config.clearance
+    radius = min(config.orbit_radius or max(spread + 1.0, 1.2), limit)
     start = rng.uniform(0, 2 * math.pi)
     angles = start + np.linspace(0.0, 2 * math.pi * config.orbit_revolutions, frames, endpoint=False)
     h0, h1 = config.height_range
     height = (h0 + h1) / 2 + (h1 - h0) / 2 * np.sin(2 * angles + rng.uniform(0, 2 * math.pi))
     positions = np.stack([centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles), height], axis=1)
+    positions[:, 2] = _lift_over_objects(extent, positions, config.clearance, window=max(2, int(fps)))
     wander = 0.05 * smooth_noise(rng, frames, 3, fps, 0.3)
     targets = np.broadcast_to(centre, (frames, 3)) + wander
     return positions, targets
@@ -233,6 +237,25 @@ def _walk(extent, frames, fps, config, rng):
         look_points.append(extent.targets[pick])
     targets = bspline_at(np.array(look_points), times / config.look_interval)
     return positions, targets
+
+
+def _lift_over_objects(extent: SceneExtent, positions: np.ndarray, clearance: float, window: int) -> np.ndarray:
+    """Camera heights raised smoothly (over +-window frames) to pass `clearance` above objects in the way."""
+    needed = positions[:, 2].copy()
+    for i, point in enumerate(positions):
+        for box in extent.boxes:
+            local = (point[:2] - box.centre) @ np.array([[math.cos(box.yaw), -math.sin(box.yaw)],
+                                                         [math.sin(box.yaw), math.cos(box.yaw)]])
+            if np.all(np.abs(local) <= box.half + clearance):
+                needed[i] = max(needed[i], box.z_range[1] + clearance + 0.05)
+    if np.all(needed == positions[:, 2]):
+        return needed
+    padded = np.pad(needed, window, mode="edge")
+    running_max = np.array([padded[i:i + 2 * window + 1].max() for i in range(len(needed))])
+    kernel = np.exp(-0.5 * (np.arange(-window, window + 1) / (window / 3)) ** 2)
+    kernel /= kernel.sum()
+    # every average over +-window of the running max still covers each frame's own need
+    return np.convolve(np.pad(running_max, window, mode="edge"), kernel, mode="valid")
 
 
 def _point_free(extent: SceneExtent, point: np.ndarray, clearance: float) -> bool:

@@ -80,9 +80,13 @@ def main(argv) -> int:
     from kernels.warp.culling import VisibilityAccumulator
     from kernels.warp.pointcloud import ObjectCloudConfig, ObjectClouds
     from kernels.warp.reprojection import reprojection_check_labels
-    from kernels.warp.runtime import device
+    from kernels.warp.runtime import BackendUnavailable, device
 
-    warp_device = device(args.backend)
+    try:
+        warp_device = device(args.backend)
+    except BackendUnavailable as error:
+        print(f"error: {error}")
+        return 2
     rng = np.random.default_rng(args.seed)
     centres, radii = sphere_scene(args.objects, rng)
     focal = 0.5 * args.height / np.tan(np.radians(27.5))

@@ -15,18 +15,20 @@ Per frame (`integrate`):
 4. Bound: an object's cloud never holds more than `max_voxels` voxels. If this frame's voxels
    together with the stored ones would exceed it, the stored voxels seen in fewer than
    `min_frames` frames (unconfirmed, mostly stray pixels) are dropped first, once per frame; if
-   that is not enough, the stored cloud is coarsened (voxel size doubled; 2x2x2 voxels merge: counts and sums add, the frame count is the maximum of the merged
-   ones, a lower bound on distinct frames), and the frame is voxelised again at the new size,
-   repeatedly until it fits. So the cloud stays bounded by lowering its resolution, never by
-   forgetting parts of the object.
+   that is not enough, the stored cloud is coarsened (voxel size doubled; 2x2x2 voxels merge:
+   counts and sums add, the frame count is the maximum of the merged ones, a lower bound on
+   distinct frames), and the frame is voxelised again at the new size, repeatedly until it fits.
+   So the cloud stays bounded by forgetting unconfirmed strays and then by lowering its
+   resolution, never by forgetting confirmed parts of the object.
 5. Robustness to stray mask pixels (the paper's first limitation): a voxel is *accepted* only if
    (a) it was seen in at least `min_frames` (2) distinct frames, (b) at least `min_neighbours` (1)
    of its 26 neighbour voxels are in the cloud, and (c) among the voxels passing (a) and (b), its
    26-connected component has at least `min_component_fraction` (0.5) of the voxels of the
    largest component. Spurious mask pixels and blobs land on surfaces away from the object, at
    new places in every frame: (a) rejects them, and (c) rejects the rare places where strays of
-   two frames coincide, which are small and detached from the object. Consequence: an object gets
-   its first box on the second frame in which it counts.
+   two frames coincide, which are detached from the object and smaller than it (with 4 blobs of
+   3-12 px per frame on the smoke scene a fraction of 0.2 let one seed in 15 through, 0.5 none).
+   Consequence: an object gets its first box on the second frame in which it counts.
 6. Boxes: the accepted voxel points, mapped to the object frame (x_obj = R x_world + t, identity
    unless set with `set_object_frame`), drive `kernels.reference.boxes.grow_boxes`.
 """

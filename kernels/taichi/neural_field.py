@@ -98,7 +98,8 @@ def _check_elements(name: str, shape) -> None:
 
 
 def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
-                  feature_major: bool | None = None, reduction_tile: int | None = None) -> "NeuralFieldKernels":
+                  feature_major: bool | None = None, reduction_tile: int | None = None,
+                  interleaved_reduction: bool | None = None) -> "NeuralFieldKernels":
     """Kernels for `spec` in `dtype` (ti.f32 or ti.f64); cached, so equal arguments share compiles.
 
     render_samples: compile-time samples per ray of `render` (24 for keyframe synthesis).
@@ -106,7 +107,10 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
         on CUDA, and measured 75 vs 88 ms per step (2 objects x 512 rays, f32, 2 shared cores) on
         CPU, where the MLP weight-gradient reduction streams one feature over a tile's samples.
         Sample-major (False) is kept and tested.
-    reduction_tile: samples per MLP-gradient reduction tile (default 256 on CUDA, 2048 on CPU).
+    reduction_tile: samples per MLP-gradient reduction tile (~N / tile atomics per weight and
+        object; default 1024 on CUDA, 2048 on CPU).
+    interleaved_reduction: tile t holds samples t, t + tiles, ... instead of a contiguous range
+        (default on CUDA: coalesced reads across a warp; contiguous on CPU: cache-friendly).
     """
     backend = runtime.current_backend()
     if backend is None:
@@ -116,10 +120,14 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
     if feature_major is None:
         feature_major = True
     if reduction_tile is None:
-        reduction_tile = 256 if backend == "gpu" else 2048
-    key = (spec, dtype, int(render_samples), bool(feature_major), int(reduction_tile))
+        reduction_tile = 1024 if backend == "gpu" else 2048
+    if interleaved_reduction is None:
+        interleaved_reduction = backend == "gpu"
+    if int(reduction_tile) < 1 or int(render_samples) < 1:
+        raise ValueError(f"reduction_tile and render_samples must be >= 1, got {reduction_tile}, {render_samples}")
+    key = (spec, dtype, int(render_samples), bool(feature_major), int(reduction_tile), bool(interleaved_reduction))
     if key not in _BUILT:
-        _BUILT[key] = NeuralFieldKernels(spec, dtype, int(render_samples), bool(feature_major), int(reduction_tile))
+        _BUILT[key] = NeuralFieldKernels(spec, dtype, *key[2:])
     return _BUILT[key]
 
 
@@ -127,9 +135,11 @@ class NeuralFieldKernels:
     """Compiled kernels of one (spec, dtype). All arrays are Taichi ndarrays of `dtype`
     (indices int32); see each method for shapes."""
 
-    def __init__(self, spec: ModelSpec, dtype, render_samples: int, feature_major: bool, reduction_tile: int):
+    def __init__(self, spec: ModelSpec, dtype, render_samples: int, feature_major: bool, reduction_tile: int,
+                 interleaved_reduction: bool):
         self.spec, self.dtype, self.render_samples = spec, dtype, render_samples
         self.feature_major, self.reduction_tile = feature_major, reduction_tile
+        self.interleaved_reduction = interleaved_reduction
         self.register_block = 4
         """Outputs per pass of a hidden layer (and inputs per pass of its backward): inputs are
         loaded once per block of 4 outputs instead of once per output, 4 accumulators in registers;
@@ -195,7 +205,7 @@ class NeuralFieldKernels:
 
         Params [C, ...] (C = model capacity): grid_shape/grid_color [C, G], mlp_geometry [C, Pg],
         mlp_color [C, Pc], world_to_cube [C, 3, 4]; gradients of the same shapes, zeroed first
-        unless zero_gradients=False (then accumulated into). slots [B] int32: the params row of
+        (all C rows, inside this launch) unless zero_gradients=False (then accumulated into). slots [B] int32: the params row of
         each batch entry. Rays per batch entry: ray_origin/ray_dir [B, R, 3] (world, t along the
         unnormalised dir), sample_t [B, R, S] increasing, target_rgb [B, R, 3], target_depth
         [B, R] (0 = no depth loss), target_mask [B, R] in {0, 1}, ray_weight [B, R] (0 = padding).
@@ -229,7 +239,7 @@ class NeuralFieldKernels:
         act_c = self._sample_buffer("act_color", batch, n, self.color.activation_width)
         delta_g = self._sample_buffer("delta_geometry", batch, n, self.geometry.delta_width)
         delta_c = self._sample_buffer("delta_color", batch, n, self.color.delta_width)
-        tiles = max(1, math.ceil(n / self.reduction_tile))
+        tiles = max(1, math.ceil(n / self.reduction_tile))  # == lanes when interleaved
         self._train(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube,
                     grad_grid_shape, grad_grid_color, grad_mlp_geometry, grad_mlp_color,
                     slots, ray_origin, ray_dir, sample_t, target_rgb, target_depth, target_mask, ray_weight,
@@ -239,9 +249,12 @@ class NeuralFieldKernels:
         return terms
 
     def last_rendered(self, batch: int, rays: int) -> dict:
-        """numpy rgb [B,R,3], depth, mask, variance [B,R] rendered by the last train_step of that shape."""
+        """numpy rgb [B,R,3], depth, mask, variance and loss (L_depth + lambda_col L_col +
+        lambda_mask L_mask, unweighted) [B,R] of the last train_step of that shape; padding rays
+        (ray_weight 0) are skipped and read 0."""
         out = self._buffer("ray_out", (batch, rays, 7)).to_numpy()
-        return {"rgb": out[..., 0:3], "depth": out[..., 3], "mask": out[..., 4], "variance": out[..., 5]}
+        return {"rgb": out[..., 0:3], "depth": out[..., 3], "mask": out[..., 4], "variance": out[..., 5],
+                "loss": out[..., 6]}
 
     def render(self, grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube, slots, ray_origin, ray_dir,
                min_transmittance: float = 0.0):
@@ -302,6 +315,7 @@ class NeuralFieldKernels:
         feature_major = self.feature_major
         tile = self.reduction_tile
         block = self.register_block
+        interleaved = self.interleaved_reduction
         arr1 = ti.types.ndarray(dtype=dt, ndim=1)
         arr2 = ti.types.ndarray(dtype=dt, ndim=2)
         arr3 = ti.types.ndarray(dtype=dt, ndim=3)
@@ -495,6 +509,20 @@ class NeuralFieldKernels:
                 sset(delta, ks, n, f, ti.cast(zero, dt))
 
         @ti.func
+        def tile_samples(t, tiles, n_total):
+            """(first sample, stride, count) of reduction tile t of `tiles`. Contiguous tiles on
+            CPU (a core streams one range); interleaved on CUDA, where consecutive threads of a warp
+            own consecutive tiles and so read consecutive samples (coalesced, feature-major)."""
+            start, stride, count = 0, 1, 0
+            if ti.static(interleaved):
+                start, stride = t, tiles
+                count = (n_total - t + tiles - 1) // tiles
+            else:
+                start = t * tile
+                count = ti.max(ti.min(tile, n_total - start), 0)
+            return start, stride, count
+
+        @ti.func
         def reduce_weight_gradients(grad: ti.template(), slots: ti.template(), act: ti.template(),
                                     delta: ti.template(), layout: ti.template(), batch, n_total, tiles):
             # A thread owns a (rows_per x cols_per) block of W over one tile: per sample it loads
@@ -505,11 +533,11 @@ class NeuralFieldKernels:
                 d_col = ti.static(layout.delta_columns[layer])
                 rows_per = ti.static(block if fan_out % block == 0 else fan_out)
                 cols_per = ti.static(2 * block if fan_in % (2 * block) == 0 else fan_in)
-                for b, t, jb, ib in ti.ndrange(batch, tiles, fan_out // rows_per, fan_in // cols_per):
-                    start = t * tile
-                    stop = ti.min(start + tile, n_total)
+                for b, jb, ib, t in ti.ndrange(batch, fan_out // rows_per, fan_in // cols_per, tiles):
+                    start, stride, count = tile_samples(t, tiles, n_total)
                     acc = ti.Matrix([[zero] * cols_per for _ in range(rows_per)], dt=dt)
-                    for n in range(start, stop):
+                    for it in range(count):
+                        n = start + it * stride
                         d = ti.Vector([sget(delta, b, n, d_col + jb * rows_per + q) for q in ti.static(range(rows_per))])
                         a = ti.Vector([sget(act, b, n, in_col + ib * cols_per + c) for c in ti.static(range(cols_per))])
                         for q, c in ti.static(ti.ndrange(rows_per, cols_per)):
@@ -517,11 +545,11 @@ class NeuralFieldKernels:
                     slot = slots[b]
                     for q, c in ti.static(ti.ndrange(rows_per, cols_per)):
                         ti.atomic_add(grad[slot, w_off + (jb * rows_per + q) * fan_in + ib * cols_per + c], acc[q, c])
-                for b, t, jb in ti.ndrange(batch, tiles, fan_out // rows_per):
-                    start = t * tile
-                    stop = ti.min(start + tile, n_total)
+                for b, jb, t in ti.ndrange(batch, fan_out // rows_per, tiles):
+                    start, stride, count = tile_samples(t, tiles, n_total)
                     acc = ti.Vector([zero] * rows_per, dt=dt)
-                    for n in range(start, stop):
+                    for it in range(count):
+                        n = start + it * stride
                         for q in ti.static(range(rows_per)):
                             acc[q] += sget(delta, b, n, d_col + jb * rows_per + q)
                     for q in ti.static(range(rows_per)):

@@ -1,5 +1,7 @@
 """Shared inputs of the neural-field kernel tests (not a test module): random batches with
 rotated, non-uniformly scaled boxes, plus rays whose samples sit exactly on box faces."""
+import os
+
 import numpy as np
 import taichi as ti
 
@@ -7,7 +9,9 @@ from kernels.reference import synthetic_batch
 from kernels.spec import ModelSpec
 from kernels.taichi import runtime
 
-runtime.init("cpu")
+# CI runs these on CPU; PRIORMAP_TEST_BACKEND=gpu runs the same checks on CUDA (only these files
+# in that process: other test modules initialise the CPU runtime).
+runtime.init(os.environ.get("PRIORMAP_TEST_BACKEND", "cpu"))
 
 from kernels.taichi.neural_field import as_ndarray  # noqa: E402
 

@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from neural_field_cases import SPEC, GRAD_ORDER, make_case, relative_error, rounded, run_train_step
+from neural_field_cases import (GRAD_ORDER, PARAM_ORDER, SPEC, make_case, relative_error, rounded, run_train_step,
+                                upload)
 from kernels.reference import encoding, training
 from kernels.reference.losses import LossConfig
 from kernels.spec import mlp_layer_offsets
-from kernels.taichi.neural_field import build_kernels
+from kernels.taichi.neural_field import as_ndarray, build_kernels
 
 CONFIG = LossConfig()
 
@@ -84,15 +85,17 @@ def test_depth_normaliser_is_a_stop_gradient():
     assert abs(values[1] - values[0]) > 1e-3 * abs(values[0])
 
 
-@pytest.mark.parametrize("dtype,tolerance,feature_major", [
-    pytest.param(ti.f64, 1e-5, True, id="f64-feature-major"),
-    pytest.param(ti.f64, 1e-5, False, id="f64-sample-major"),
-    pytest.param(ti.f32, 1e-3, True, id="f32-feature-major")])
-def test_taichi_gradients_match_reference(dtype, tolerance, feature_major):
-    # more rays than one reduction tile on CPU (2048 samples) so tiles are summed across
+@pytest.mark.parametrize("dtype,tolerance,options", [
+    pytest.param(ti.f64, 1e-5, {}, id="f64-default"),
+    pytest.param(ti.f32, 1e-3, {}, id="f32-default"),
+    # the other scratch layout and the CUDA reduction order, checked on CPU
+    pytest.param(ti.f64, 1e-5, {"feature_major": False, "interleaved_reduction": True, "reduction_tile": 1000},
+                 id="f64-sample-major-interleaved")])
+def test_taichi_gradients_match_reference(dtype, tolerance, options):
+    # 2800 samples per object: several reduction tiles (the last one partial) are summed
     params, slots, rays = make_case(seed=14, capacity=3, slots=[2, 0], rays=200)
     params, rays = rounded(params, dtype), rounded(rays, dtype)
-    kernels = build_kernels(SPEC, dtype, feature_major=feature_major)
+    kernels = build_kernels(SPEC, dtype, **options)
     assert rays["sample_t"].shape[1] * SPEC.samples_per_ray > kernels.reduction_tile
     _, _, grads, _ = run_train_step(kernels, params, slots, rays, CONFIG)
     _, _, expected = training.training_step(SPEC, params, slots, rays, CONFIG)
@@ -127,5 +130,8 @@ def test_launch_count_does_not_depend_on_object_count():
         params, slots, rays = make_case(seed=16, capacity=batch, slots=list(range(batch)), rays=8, faces=False)
         before = kernels.launches
         run_train_step(kernels, params, slots, rays, CONFIG)
+        device = upload(params, ti.f64)
+        kernels.render(*(device[name] for name in PARAM_ORDER), as_ndarray(slots, ti.i32),
+                       as_ndarray(rays["ray_origin"], ti.f64), as_ndarray(rays["ray_dir"], ti.f64))
         counts.append(kernels.launches - before)
-    assert counts[0] == counts[1] == 1
+    assert counts[0] == counts[1] == 2  # one training launch + one render launch, any K

@@ -88,3 +88,26 @@ def test_depth_png_is_millimetres():
     back = mm.astype(np.float64) / DEPTH_SCALE
     ok = depth < 65.5
     assert np.all(np.abs(back[ok] - depth[ok]) <= 0.0005 + 1e-6)
+
+
+@pytest.mark.parametrize("from_below", [False, True])
+def test_one_sided_triangles_render_from_both_sides(from_below):
+    """Back-face culling is off: an open mesh seen from its back still gives depth and ids."""
+    import mujoco
+
+    from scenes.render import SceneRenderer
+
+    xml = """<mujoco><visual><headlight active="0"/><global offwidth="64" offheight="48"/></visual>
+      <statistic extent="2" center="0 0 0"/>
+      <asset><mesh name="sheet" inertia="shell" vertex="-0.5 -0.5 0  0.5 -0.5 0  0.5 0.5 0  -0.5 0.5 0" face="0 1 2  0 2 3"/></asset>
+      <worldbody><light directional="true" dir="0 0 -1" pos="0 0 3"/>
+      <geom type="mesh" mesh="sheet" contype="0" conaffinity="0"/><camera name="render" fovy="45"/></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    renderer = SceneRenderer(model, 64, 48)
+    try:
+        z = -1.0 if from_below else 1.0
+        _, depth, geom_ids = renderer.render(look_at(np.array([0.01, 0.02, z]), np.zeros(3)))
+    finally:
+        renderer.close()
+    assert geom_ids[24, 32] == 0
+    assert depth[24, 32] == pytest.approx(1.0, abs=0.005)

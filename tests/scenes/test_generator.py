@@ -131,3 +131,29 @@ def test_bad_arguments_fail_clearly(tmp_path):
         generate_scene("smoke", tmp_path, frames=0, progress=False)
     with pytest.raises(ValueError, match="trajectory"):
         generate_scene("smoke", tmp_path, frames=1, trajectory="spiral", progress=False)
+
+
+def test_user_mesh_from_a_spec_file_is_placed_and_exported(tmp_path):
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    mesh.export(tmp_path / "ball.obj")
+    spec = {"name": "mine", "room": {"size": [3.0, 3.0]},
+            "objects": [{"name": "table_1", "category": "table", "position": [0, 0]},
+                        {"name": "ball", "mesh": "ball.obj", "scale": 2.0, "category": "toy", "on": "table_1"}]}
+    (tmp_path / "mine.json").write_text(json.dumps(spec))
+    result = generate_scene(tmp_path / "mine.json", tmp_path / "out", frames=1, width=32, height=24, progress=False)
+    manifest = json.loads((result.sequence_dirs[0] / "scene.json").read_text())
+    ball = next(o for o in manifest["objects"] if o["name"] == "ball")
+    assert ball["category"] == "toy" and manifest["generator"]["preset"] == "mine"
+    exported = trimesh.load(result.sequence_dirs[0] / ball["canonical_mesh"], process=False)
+    np.testing.assert_allclose(exported.extents, [0.2, 0.2, 0.2], atol=1e-3)  # scale applied, metres
+    table = trimesh.load(result.sequence_dirs[0] / manifest["objects"][0]["mesh"], process=False)
+    world = trimesh.load(result.sequence_dirs[0] / ball["mesh"], process=False)
+    assert world.bounds[0, 2] == pytest.approx(table.bounds[1, 2], abs=0.003)
+
+
+def test_rerun_into_the_same_folder_leaves_no_stale_frames(tmp_path):
+    generate_scene("smoke", tmp_path, frames=3, width=32, height=24, progress=False)
+    generate_scene("smoke", tmp_path, frames=2, width=32, height=24, progress=False)
+    for kind in ("rgb", "depth", "semantic_instance", "semantic_class"):
+        assert sorted(p.name for p in (tmp_path / "seq0" / kind).iterdir()) == [f"{kind}_0.png", f"{kind}_1.png"]
+    assert len((tmp_path / "seq0" / "traj_w_c.txt").read_text().splitlines()) == 2

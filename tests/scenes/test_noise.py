@@ -45,6 +45,7 @@ def test_edge_dropout_only_removes_depth_along_discontinuities():
     assert dropped.any() and np.all(band[dropped])
     assert np.all(dropped == band)  # probability 1: the whole band
     assert noisy[5, 5] == depth[5, 5] and noisy[45, 60] == depth[45, 60]  # interiors untouched
+    assert np.all(noisy[0, :100] > 0) and np.all(noisy[:, 0] > 0)  # the image border is no depth edge
     half = apply_depth_noise(depth, K, dataclasses.replace(config, edge_dropout=0.5), np.random.default_rng(0))
     assert 0.3 < ((half == 0) & band).sum() / band.sum() < 0.7
 

@@ -1,0 +1,83 @@
+"""Assemble library entries: the cloud, features, keyframes and descriptor around a fitted model.
+
+Fitting the model itself (the paper's 500 steps on ~40 renders, or a finished mapping run) is the
+mapper's job; these helpers build everything else an entry stores.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from engine.camera import Intrinsics
+from engine.library.descriptor import HandcraftedDescriptor
+from engine.library.registration import DEFAULT_VOXEL_FRACTION, RegistrationConfig, library_cloud, voxel_size_for
+from engine.library.store import LibraryEntry, ModelParameters, Provenance
+from engine.library.views import RaycastRenderer, RenderedView, orbit_poses
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshEntryConfig:
+    """How an entry is built from a textured mesh."""
+
+    views: int = 12
+    """Rendered views (keyframe poses and descriptor views) around the object."""
+    distance_factor: float = 2.5
+    """Camera distance from the box centre, x the largest box side."""
+    elevation_deg: tuple[float, float] = (10.0, 60.0)
+    """Camera elevation range above the object's horizontal plane, degrees."""
+    image_width: int = 320
+    """Width of the rendered views, pixels."""
+    image_height: int = 240
+    """Height of the rendered views, pixels."""
+    fov_y_deg: float = 45.0
+    """Vertical field of view of the rendered views, degrees."""
+    surface_samples: int = 40_000
+    """Points sampled on the mesh surface before voxel downsampling."""
+    voxel_fraction: float = DEFAULT_VOXEL_FRACTION
+    """Cloud voxel = this x the largest box side."""
+    seed: int = 0
+    """Seed of view placement and surface sampling."""
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        focal = (self.image_height / 2) / np.tan(np.radians(self.fov_y_deg) / 2)
+        return Intrinsics(focal, focal, self.image_width / 2 - 0.5, self.image_height / 2 - 0.5,
+                          self.image_width, self.image_height)
+
+
+def render_mesh_views(mesh, uv, texture, config: MeshEntryConfig = MeshEntryConfig()) -> list[RenderedView]:
+    """Views of a textured mesh (its own frame, z up) from `config.views` orbit poses; instance 1 = the mesh."""
+    lower, upper = mesh.bounds
+    renderer = RaycastRenderer()
+    renderer.add(mesh, 1, uv=uv, texture=texture)
+    poses = orbit_poses(0.5 * (lower + upper), config.distance_factor * float(np.max(upper - lower)), config.views,
+                        np.random.default_rng(config.seed), config.elevation_deg)
+    return [renderer.render(pose, config.intrinsics) for pose in poses]
+
+
+def mesh_entry(name: str, category: str, mesh, uv, texture, model: ModelParameters, mesh_path: str,
+               config: MeshEntryConfig = MeshEntryConfig(), descriptor=None,
+               registration: RegistrationConfig = RegistrationConfig()) -> LibraryEntry:
+    """A library entry for a textured trimesh (object frame = mesh frame) and a model fitted to it.
+
+    The descriptor averages the descriptors of the rendered mesh views (the paper renders the
+    model; with a well-fitted model both agree); keyframes are those views' poses.
+    """
+    import trimesh
+
+    descriptor = descriptor or HandcraftedDescriptor()
+    views = render_mesh_views(mesh, uv, texture, config)
+    solid = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
+    solid.merge_vertices()
+    samples, faces = trimesh.sample.sample_surface(solid, config.surface_samples, seed=config.seed)
+    lower, upper = solid.bounds
+    voxel = voxel_size_for(upper - lower, config.voxel_fraction)
+    points, normals, fpfh = library_cloud(samples, voxel, solid.face_normals[faces], registration)
+    return LibraryEntry(
+        name=name, category=category, model=model, box_lower=lower.astype(np.float64),
+        box_upper=upper.astype(np.float64), points=points, normals=normals, voxel_size=voxel, fpfh=fpfh,
+        keyframe_poses=np.stack([view.T_wc for view in views]),
+        keyframe_intrinsics=tuple(view.intrinsics for view in views),
+        descriptor=descriptor.describe_views([v.rgb for v in views], [v.instance == 1 for v in views]),
+        descriptor_kind=descriptor.kind, provenance=Provenance.from_mesh(mesh_path))

@@ -1,0 +1,165 @@
+"""Ray-cast RGB-D-instance views of textured triangle meshes (open3d RaycastingScene, CPU).
+
+Used to build library entries from meshes (views for fitting, retrieval descriptors, keyframe
+poses) and by tests that need exact synthetic frames. Shading is view-independent on purpose (a
+fixed directional light in the scene frame plus ambient), so an object keeps its colours from
+every viewpoint, as with MuJoCo's head light off (DESIGN §4).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from engine.camera import Intrinsics, check_rigid, pixel_rays
+
+LIGHT_DIRECTION = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+"""Unit direction towards the light, scene frame (z up: light from above)."""
+AMBIENT = 0.55
+"""Shade of a surface facing away from the light; facing it gives 1.0."""
+
+
+@dataclasses.dataclass
+class RenderedView:
+    """One ray-cast view, arrays at the resolution of `intrinsics`."""
+
+    rgb: np.ndarray
+    """float32 [H, W, 3] in [0, 1]; background pixels are 0."""
+    depth: np.ndarray
+    """float32 [H, W] planar depth, metres; 0 where no surface was hit."""
+    instance: np.ndarray
+    """int32 [H, W] instance id of the hit mesh; 0 = nothing hit."""
+    T_wc: np.ndarray
+    """[4, 4] camera -> scene pose it was rendered from."""
+    intrinsics: Intrinsics
+
+
+@dataclasses.dataclass
+class _Surface:
+    vertices: np.ndarray
+    faces: np.ndarray
+    instance_id: int
+    uv: np.ndarray | None
+    texture: np.ndarray | None
+    colour: np.ndarray
+
+
+class RaycastRenderer:
+    """A scene of triangle meshes, each with an instance id and a texture or a flat colour."""
+
+    def __init__(self):
+        self._surfaces: list[_Surface] = []
+        self._scene = None
+
+    def add(self, mesh, instance_id: int, uv: np.ndarray | None = None, texture: np.ndarray | None = None,
+            colour=(0.7, 0.7, 0.7), T_world_mesh: np.ndarray | None = None) -> None:
+        """Add a trimesh (vertices in its own frame, placed by T_world_mesh) as `instance_id` (> 0).
+
+        uv: [V, 2] per-vertex texture coordinates (OBJ convention, v = 0 at the image bottom) with
+        texture uint8 [h, w, 3]; without them the mesh is the flat `colour` (RGB in [0, 1]).
+        """
+        if int(instance_id) <= 0:
+            raise ValueError(f"instance_id must be > 0 (0 is background), got {instance_id}")
+        vertices = np.asarray(mesh.vertices, np.float64)
+        if T_world_mesh is not None:
+            T = check_rigid(T_world_mesh, "T_world_mesh")
+            vertices = vertices @ T[:3, :3].T + T[:3, 3]
+        if (uv is None) != (texture is None):
+            raise ValueError("give both uv and texture, or neither")
+        if uv is not None:
+            uv = np.asarray(uv, np.float64)
+            if uv.shape != (len(vertices), 2):
+                raise ValueError(f"uv must be [V={len(vertices)}, 2], got {uv.shape}")
+            texture = np.asarray(texture)
+            if texture.dtype != np.uint8 or texture.ndim != 3 or texture.shape[2] != 3:
+                raise ValueError(f"texture must be uint8 [h, w, 3], got {texture.dtype} {texture.shape}")
+        self._surfaces.append(_Surface(vertices, np.asarray(mesh.faces, np.int64), int(instance_id), uv, texture,
+                                       np.asarray(colour, np.float64)))
+        self._scene = None
+
+    def _build(self):
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        for surface in self._surfaces:
+            scene.add_triangles(o3d.core.Tensor(surface.vertices.astype(np.float32)),
+                                o3d.core.Tensor(surface.faces.astype(np.uint32)))
+        return scene
+
+    def render(self, T_wc: np.ndarray, intrinsics: Intrinsics) -> RenderedView:
+        """Cast one ray per pixel centre from camera pose T_wc (OpenCV axes)."""
+        import open3d as o3d
+
+        if not self._surfaces:
+            raise ValueError("RaycastRenderer.render: no meshes added")
+        if self._scene is None:
+            self._scene = self._build()
+        T_wc = check_rigid(T_wc, "T_wc")
+        v, u = np.mgrid[0:intrinsics.height, 0:intrinsics.width]
+        origins, directions = pixel_rays(intrinsics, T_wc, u.ravel(), v.ravel())
+        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+        hits = self._scene.cast_rays(o3d.core.Tensor(rays))
+        # Directions have z = 1 in the camera frame, so the ray parameter is planar depth.
+        t_hit = hits["t_hit"].numpy().astype(np.float64)
+        geometry = hits["geometry_ids"].numpy().astype(np.int64)
+        primitive = hits["primitive_ids"].numpy().astype(np.int64)
+        barycentric = hits["primitive_uvs"].numpy().astype(np.float64)
+        normals = hits["primitive_normals"].numpy().astype(np.float64)
+        hit = np.isfinite(t_hit)
+        rgb = np.zeros((len(t_hit), 3))
+        instance = np.zeros(len(t_hit), np.int32)
+        for index, surface in enumerate(self._surfaces):
+            chosen = hit & (geometry == index)
+            instance[chosen] = surface.instance_id
+            albedo = self._albedo(surface, primitive[chosen], barycentric[chosen])
+            facing = np.abs(normals[chosen] @ LIGHT_DIRECTION)  # two-sided: thin or open surfaces
+            rgb[chosen] = albedo * (AMBIENT + (1.0 - AMBIENT) * facing)[:, None]
+        depth = np.where(hit, t_hit, 0.0)
+        shape = intrinsics.shape
+        return RenderedView(rgb=np.clip(rgb, 0, 1).reshape(shape + (3,)).astype(np.float32),
+                            depth=depth.reshape(shape).astype(np.float32), instance=instance.reshape(shape),
+                            T_wc=T_wc, intrinsics=intrinsics)
+
+    @staticmethod
+    def _albedo(surface: _Surface, primitive: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+        if surface.uv is None:
+            return np.broadcast_to(surface.colour, (len(primitive), 3))
+        corners = surface.faces[primitive]
+        weights = np.stack([1.0 - barycentric[:, 0] - barycentric[:, 1], barycentric[:, 0], barycentric[:, 1]], 1)
+        uv = np.einsum("nk,nkc->nc", weights, surface.uv[corners])
+        height, width = surface.texture.shape[:2]
+        column = np.clip(np.floor(uv[:, 0] * width), 0, width - 1).astype(np.int64)
+        row = np.clip(np.floor((1.0 - uv[:, 1]) * height), 0, height - 1).astype(np.int64)
+        return surface.texture[row, column].astype(np.float64) / 255.0
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera -> world pose (OpenCV axes) of a camera at `eye` looking at `target` with `up` roughly up."""
+    eye, target, up = (np.asarray(x, np.float64) for x in (eye, target, up))
+    forward = target - eye
+    if np.linalg.norm(forward) < 1e-12:
+        raise ValueError("look_at: eye and target coincide")
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-9:
+        right = np.cross(forward, [1.0, 0.0, 0.0] if abs(forward[0]) < 0.9 else [0.0, 1.0, 0.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, down, forward], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def orbit_poses(centre, distance: float, count: int, rng: np.random.Generator,
+                elevation_deg: tuple[float, float] = (10.0, 60.0)) -> np.ndarray:
+    """[count, 4, 4] poses looking at `centre` from `distance` metres, azimuth evenly spread with a
+    random phase, elevation uniform in `elevation_deg` (degrees above the horizontal)."""
+    if count < 1 or distance <= 0:
+        raise ValueError(f"orbit_poses: need count >= 1 and distance > 0, got {count}, {distance}")
+    centre = np.asarray(centre, np.float64)
+    azimuth = rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.arange(count) / count
+    elevation = np.radians(rng.uniform(*elevation_deg, size=count))
+    offsets = distance * np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                                   np.sin(elevation)], axis=1)
+    return np.stack([look_at(centre + offset, centre) for offset in offsets])

@@ -1,0 +1,102 @@
+"""End-to-end mapper tests on the generated smoke scene (3 objects), CPU, reduced settings."""
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from engine.config import load_config
+from engine.datasets import DatasetError, open_sequence
+from engine.run import reconstruct
+
+# Small but real: every setting not named here is the paper's. Background grid = object grid
+# so both share one compiled kernel set.
+SMALL = {
+    "sampling": {"rays_per_object": 768, "keyframes_per_step": 4},
+    "keyframes": {"object_interval": 5, "background_interval": 10},
+    "optim": {"steps_per_frame": 4, "grid_lr": 0.02, "mlp_lr": 0.002},
+    "background": {"rays": 512, "grid_base_resolution": 16, "grid_levels": 3},
+    "meshing": {"voxel_size_m": 0.005},
+    "checkpoint": {"every_n_frames": 10},
+}
+FRAMES = 30
+
+
+@pytest.fixture(scope="module")
+def full_run(smoke_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mapper") / "run"
+    result = reconstruct(smoke_scene / "seq0", out, config=load_config(SMALL), frames=FRAMES, progress=False)
+    return out, result
+
+
+def test_every_object_gets_an_accurate_mesh(full_run, smoke_scene):
+    from engine.evaluation.config import EvaluationConfig
+    from engine.evaluation.run import evaluate_run
+
+    out, result = full_run
+    sequence = open_sequence(smoke_scene / "seq0")
+    for info in sequence.objects:
+        assert (out / "meshes" / f"obj_{info.instance_id}.ply").exists(), f"no mesh for object {info.instance_id}"
+    assert (out / "scene.ply").exists()
+    metrics = evaluate_run(out, smoke_scene, EvaluationConfig(frame_stride=3, evaluate_scene=False))
+    for instance_id, row in metrics["objects"].items():
+        seen = row["surface"]["seen"]
+        # 30 frames at 320x240 with ~100 steps per object: surfaces within a few voxels of the
+        # 5 mm lattice. A wrong pose/transform convention puts them centimetres off.
+        assert seen["acc_cm"] < 1.5, (instance_id, seen)
+        assert seen["cr_5cm_pct"] > 80.0, (instance_id, seen)
+
+
+def test_run_folder_contents(full_run):
+    out, result = full_run
+    config = json.loads((out / "config.json").read_text())
+    assert config["mapper"]["sampling"]["rays_per_object"] == 768 and config["method"] == "ours"
+    timings = json.loads((out / "timings.json").read_text())
+    assert len(timings["per_frame"]) == FRAMES
+    assert {"data", "warp", "optimisation"} <= set(timings["per_frame"][-1])
+    losses = [json.loads(line) for line in (out / "losses.jsonl").read_text().splitlines()]
+    assert len(losses) == FRAMES
+    first = next(row for row in losses if row["losses"])
+    last = losses[-1]
+    for key in first["losses"]:
+        assert last["losses"][key][3] < first["losses"][key][3], "the total loss of every model falls"
+
+
+def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, monkeypatch):
+    from engine import mapper as mapper_module
+
+    out, _ = full_run
+    interrupted = tmp_path / "run"
+    original_step = mapper_module.Mapper.step
+
+    def dying_step(self, frame):
+        if self.frames_seen == 15:
+            raise KeyboardInterrupt("simulated kill")
+        return original_step(self, frame)
+
+    monkeypatch.setattr(mapper_module.Mapper, "step", dying_step)
+    with pytest.raises(KeyboardInterrupt):
+        reconstruct(smoke_scene / "seq0", interrupted, config=load_config(SMALL), frames=FRAMES, progress=False)
+    monkeypatch.setattr(mapper_module.Mapper, "step", original_step)
+    assert (interrupted / "checkpoint.npz").exists()
+    reconstruct(smoke_scene / "seq0", interrupted, config=load_config(SMALL), frames=FRAMES, resume=True,
+                progress=False)
+    from engine import checkpoint
+    want, _ = checkpoint.load(out / "checkpoint.npz")
+    got, _ = checkpoint.load(interrupted / "checkpoint.npz")
+    for group in ("grid_shape", "mlp_geometry", "grid_color", "mlp_color"):
+        a, b = want["objects"][group], got["objects"][group]
+        # Float atomics make CPU runs reproducible only up to summation order.
+        assert np.allclose(a, b, rtol=1e-3, atol=1e-4), (group, np.abs(a - b).max())
+    losses_a = (out / "losses.jsonl").read_text().splitlines()
+    losses_b = (interrupted / "losses.jsonl").read_text().splitlines()
+    assert len(losses_a) == len(losses_b) == FRAMES
+
+
+def test_resume_refuses_a_different_config(full_run, smoke_scene):
+    from engine.run import RunError
+
+    out, _ = full_run
+    other = dict(SMALL, seed=1)
+    with pytest.raises(RunError, match="differs"):
+        reconstruct(smoke_scene / "seq0", out, config=load_config(other), frames=FRAMES, resume=True, progress=False)
