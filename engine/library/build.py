@@ -6,12 +6,14 @@ mapper's job; these helpers build everything else an entry stores.
 from __future__ import annotations
 
 import dataclasses
+from typing import Sequence
 
 import numpy as np
 
 from engine.camera import Intrinsics
 from engine.library.descriptor import HandcraftedDescriptor
-from engine.library.registration import DEFAULT_VOXEL_FRACTION, RegistrationConfig, library_cloud, voxel_size_for
+from engine.library.registration import (DEFAULT_VOXEL_FRACTION, RegistrationConfig, SurfaceCloud, library_cloud,
+                                         voxel_size_for)
 from engine.library.store import LibraryEntry, ModelParameters, Provenance
 from engine.library.views import RaycastRenderer, RenderedView, orbit_poses
 
@@ -56,28 +58,41 @@ def render_mesh_views(mesh, uv, texture, config: MeshEntryConfig = MeshEntryConf
     return [renderer.render(pose, config.intrinsics) for pose in poses]
 
 
+def assemble_entry(name: str, category: str, model: ModelParameters, box_lower, box_upper, cloud: SurfaceCloud,
+                   views: Sequence[RenderedView], provenance: Provenance, descriptor=None) -> LibraryEntry:
+    """An entry from its parts, everything in the object frame.
+
+    views: rendered RGB + instance (1 = the object) views whose poses become the stored keyframes
+    and whose descriptors are averaged into the retrieval vector (the paper renders the fitted
+    model from stored keyframe poses; renders of the source mesh serve as well for mesh entries).
+    """
+    if not views:
+        raise ValueError(f"library entry {name!r}: at least one view is needed for the descriptor")
+    descriptor = descriptor or HandcraftedDescriptor()
+    return LibraryEntry(
+        name=name, category=category, model=model, box_lower=np.asarray(box_lower, np.float64),
+        box_upper=np.asarray(box_upper, np.float64), points=cloud.points, normals=cloud.normals,
+        voxel_size=cloud.voxel_size, fpfh=cloud.fpfh, fpfh_radius=cloud.fpfh_radius,
+        keyframe_poses=np.stack([view.T_wc for view in views]),
+        keyframe_intrinsics=tuple(view.intrinsics for view in views),
+        descriptor=descriptor.describe_views([v.rgb for v in views], [v.instance == 1 for v in views]),
+        descriptor_kind=descriptor.kind, provenance=provenance)
+
+
 def mesh_entry(name: str, category: str, mesh, uv, texture, model: ModelParameters, mesh_path: str,
                config: MeshEntryConfig = MeshEntryConfig(), descriptor=None,
                registration: RegistrationConfig = RegistrationConfig()) -> LibraryEntry:
     """A library entry for a textured trimesh (object frame = mesh frame) and a model fitted to it.
 
-    The descriptor averages the descriptors of the rendered mesh views (the paper renders the
-    model; with a well-fitted model both agree); keyframes are those views' poses.
+    The cloud is sampled on the surface (seam duplicates merged) with the faces' normals.
     """
     import trimesh
 
-    descriptor = descriptor or HandcraftedDescriptor()
-    views = render_mesh_views(mesh, uv, texture, config)
     solid = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
     solid.merge_vertices()
     samples, faces = trimesh.sample.sample_surface(solid, config.surface_samples, seed=config.seed)
     lower, upper = solid.bounds
-    voxel = voxel_size_for(upper - lower, config.voxel_fraction)
-    points, normals, fpfh = library_cloud(samples, voxel, solid.face_normals[faces], registration)
-    return LibraryEntry(
-        name=name, category=category, model=model, box_lower=lower.astype(np.float64),
-        box_upper=upper.astype(np.float64), points=points, normals=normals, voxel_size=voxel, fpfh=fpfh,
-        keyframe_poses=np.stack([view.T_wc for view in views]),
-        keyframe_intrinsics=tuple(view.intrinsics for view in views),
-        descriptor=descriptor.describe_views([v.rgb for v in views], [v.instance == 1 for v in views]),
-        descriptor_kind=descriptor.kind, provenance=Provenance.from_mesh(mesh_path))
+    cloud = library_cloud(samples, voxel_size_for(upper - lower, config.voxel_fraction), solid.face_normals[faces],
+                          registration)
+    return assemble_entry(name, category, model, lower, upper, cloud, render_mesh_views(mesh, uv, texture, config),
+                          Provenance.from_mesh(mesh_path), descriptor)

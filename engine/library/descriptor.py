@@ -29,12 +29,14 @@ import numpy as np
 
 from engine.library.store import LibraryEntry, as_entries
 
-DEFAULT_THRESHOLD = 0.90
-"""Minimum cosine similarity of a retrieved entry (handcrafted backend). Measured on generator
-objects (README, library section): same object from other views scores 0.93-0.99, other objects
-of the same category 0.44-0.93 with most below 0.85; 0.90 keeps the true match of every object
-tried while rejecting most same-category look-alikes, and registration validation is the second
-filter. CLIP scores live on another scale (the paper uses 0.7)."""
+DEFAULT_THRESHOLD = 0.85
+"""Minimum cosine similarity of a retrieved entry (handcrafted backend). Measured on 48 generator
+objects (8 tabletop categories x 6, 8 ray-cast views per entry, 3 query views each at another
+distance and elevation over a random background): same object 0.72-0.99 (median 0.975, 5th
+percentile 0.86), other objects of the same category median 0.39. At 0.85 the true entry passes for
+95.8 % of queries while 9.9 % of same-category others do (mostly the generator's look-alike
+cardboard boxes, 1-4 % elsewhere); those are left to registration validation, the second filter.
+The paper's 0.7 is for CLIP scores, which live on another scale."""
 
 
 class DescriptorUnavailable(RuntimeError):
@@ -115,7 +117,8 @@ def crop_object(rgb, mask, config: DescriptorConfig = DescriptorConfig()) -> tup
     rows, columns = np.nonzero(mask)
     centre = np.array([rows.min() + rows.max(), columns.min() + columns.max()]) / 2.0
     side = int(np.ceil((max(np.ptp(rows), np.ptp(columns)) + 1) * (1 + 2 * config.crop_margin)))
-    top, left = (np.round(centre - (side - 1) / 2.0)).astype(int)
+    # floor(x + 0.5), not round(): half-even rounding would shift the crop by a pixel with the object.
+    top, left = np.floor(centre - (side - 1) / 2.0 + 0.5).astype(int)
     canvas = np.empty((side, side, 3), np.float32)
     canvas[:] = config.background
     coverage = np.zeros((side, side), np.float32)

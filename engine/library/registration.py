@@ -43,7 +43,8 @@ class RegistrationConfig:
     normal_radius_voxels: float = 2.5
     """Radius of the normal estimation neighbourhood, voxels."""
     feature_radius_voxels: float = 5.0
-    """Radius of the FPFH neighbourhood, voxels."""
+    """Radius of the FPFH neighbourhood of new library clouds, voxels (registration uses the radius
+    stored with the entry)."""
     max_neighbours: int = 100
     """Neighbours at most for normals and FPFH."""
     ransac_distance_voxels: float = 1.5
@@ -84,7 +85,8 @@ class RegistrationConfig:
     hidden_point_radius_factor: float = 100.0
     """Hidden point removal radius = this x the distance from the camera to the farthest point."""
     seed: int = 0
-    """Seed of open3d's RANSAC."""
+    """Seed of open3d's RANSAC. Poses then repeat up to the last bits (~1e-16 measured): open3d's
+    parallel reductions do not fix their summation order."""
     device: str = "cpu"
     """Warp device of the reprojection check ('cpu' or 'cuda:0')."""
 
@@ -173,12 +175,11 @@ def _estimate_normals(cloud, voxel: float, config: RegistrationConfig) -> None:
                                                                 max_nn=config.max_neighbours // 3))
 
 
-def _fpfh(cloud, voxel: float, config: RegistrationConfig):
+def _fpfh(cloud, radius: float, config: RegistrationConfig):
     import open3d as o3d
 
     return o3d.pipelines.registration.compute_fpfh_feature(
-        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius_voxels * voxel,
-                                                    max_nn=config.max_neighbours))
+        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=config.max_neighbours))
 
 
 def _feature(fpfh: np.ndarray):
@@ -189,10 +190,26 @@ def _feature(fpfh: np.ndarray):
     return feature
 
 
+@dataclasses.dataclass
+class SurfaceCloud:
+    """A library entry's cloud: one point per voxel, unit outward normals, FPFH features."""
+
+    points: np.ndarray
+    """[N, 3] object frame, metres."""
+    normals: np.ndarray
+    """[N, 3] unit outward normals."""
+    fpfh: np.ndarray
+    """[33, N] FPFH features."""
+    voxel_size: float
+    """Downsampling voxel, metres."""
+    fpfh_radius: float
+    """FPFH neighbourhood radius, metres."""
+
+
 def library_cloud(points: np.ndarray, voxel_size: float, normals: np.ndarray | None = None,
-                  config: RegistrationConfig = RegistrationConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(points [N, 3], unit normals [N, 3], FPFH [33, N]) of an object-frame surface cloud, one
-    point per voxel of `voxel_size` metres: what a library entry stores.
+                  config: RegistrationConfig = RegistrationConfig()) -> SurfaceCloud:
+    """The cloud a library entry stores: `points` (object frame) downsampled to one point per voxel
+    of `voxel_size` metres, with normals and FPFH features (radius config.feature_radius_voxels voxels).
 
     normals: outward normals of the input points (e.g. from a mesh), averaged per voxel; without
     them normals are estimated and oriented away from the cloud's centroid (right for convex-ish
@@ -203,19 +220,22 @@ def library_cloud(points: np.ndarray, voxel_size: float, normals: np.ndarray | N
     points = np.asarray(points, np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
         raise ValueError(f"library_cloud: points must be [N >= 3, 3], got {points.shape}")
+    if normals is not None and np.shape(normals) != points.shape:
+        raise ValueError(f"library_cloud: normals must match points {points.shape}, got {np.shape(normals)}")
     cloud = _cloud(points, normals).voxel_down_sample(voxel_size)
     if normals is None:
         _estimate_normals(cloud, voxel_size, config)
-        centre = np.asarray(cloud.points).mean(axis=0)
-        outward = np.asarray(cloud.points) - centre
-        flip = np.sum(np.asarray(cloud.normals) * outward, axis=1) < 0
-        estimated = np.asarray(cloud.normals)
-        estimated[flip] *= -1
+        outward = np.asarray(cloud.points) - np.asarray(cloud.points).mean(axis=0)
+        estimated = np.asarray(cloud.normals).copy()
+        estimated[np.sum(estimated * outward, axis=1) < 0] *= -1
         cloud.normals = o3d.utility.Vector3dVector(estimated)
     unit = np.asarray(cloud.normals)
     unit = unit / np.maximum(np.linalg.norm(unit, axis=1, keepdims=True), 1e-12)
     cloud.normals = o3d.utility.Vector3dVector(unit)
-    return np.asarray(cloud.points).copy(), unit.copy(), np.asarray(_fpfh(cloud, voxel_size, config).data).copy()
+    radius = config.feature_radius_voxels * voxel_size
+    return SurfaceCloud(points=np.asarray(cloud.points).copy(), normals=unit.copy(),
+                        fpfh=np.asarray(_fpfh(cloud, radius, config).data).copy(), voxel_size=float(voxel_size),
+                        fpfh_radius=float(radius))
 
 
 def view_cloud(view: ObjectView, voxel_size: float, config: RegistrationConfig):
@@ -246,7 +266,7 @@ def register(entry, view: ObjectView, config: RegistrationConfig = RegistrationC
         return _not_attempted(len(source.points), f"current view has {len(source.points)} points after "
                               f"downsampling, fewer than {config.min_view_points}")
     target = _cloud(entry.points, entry.normals)
-    source_features = _fpfh(source, voxel, config)
+    source_features = _fpfh(source, entry.fpfh_radius, config)
     target_features = _feature(entry.fpfh)
     centre = np.asarray(entry.points).mean(axis=0)
     best = None

@@ -209,6 +209,9 @@ class LibraryEntry:
     registration downsamples the current view with the same size."""
     fpfh: np.ndarray
     """[33, N] FPFH features of `points` (open3d layout)."""
+    fpfh_radius: float
+    """Neighbourhood radius (metres) the FPFH features were computed with; registration describes
+    the current view with the same radius."""
     keyframe_poses: np.ndarray
     """[M, 4, 4] camera -> object poses T_object_camera of the stored keyframes (OpenCV axes)."""
     keyframe_intrinsics: tuple[Intrinsics, ...]
@@ -239,6 +242,9 @@ class LibraryEntry:
         if not (np.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise ValueError(f"{where}: voxel_size must be positive metres, got {self.voxel_size!r}")
         self.voxel_size = float(self.voxel_size)
+        if not (np.isfinite(self.fpfh_radius) and self.fpfh_radius > 0):
+            raise ValueError(f"{where}: fpfh_radius must be positive metres, got {self.fpfh_radius!r}")
+        self.fpfh_radius = float(self.fpfh_radius)
         self.keyframe_poses = _float_array(self.keyframe_poses, f"{where} keyframe_poses", ndim=3)
         if self.keyframe_poses.shape[1:] != (4, 4):
             raise ValueError(f"{where}: keyframe_poses must be [M, 4, 4], got {self.keyframe_poses.shape}")
@@ -287,6 +293,7 @@ class LibraryEntry:
             "category": self.category,
             "spec": spec_to_json(self.model.spec),
             "voxel_size": self.voxel_size,
+            "fpfh_radius": self.fpfh_radius,
             "keyframe_intrinsics": [dataclasses.asdict(k) for k in self.keyframe_intrinsics],
             "descriptor_kind": self.descriptor_kind,
             "provenance": dataclasses.asdict(self.provenance),
@@ -388,6 +395,7 @@ def _entry_from(metadata: dict, arrays: dict[str, np.ndarray]) -> LibraryEntry:
         name=metadata["name"], category=metadata["category"], model=model,
         box_lower=arrays["box_lower"], box_upper=arrays["box_upper"], points=arrays["points"],
         normals=arrays["normals"], voxel_size=metadata["voxel_size"], fpfh=arrays["fpfh"],
+        fpfh_radius=metadata["fpfh_radius"],
         keyframe_poses=arrays["keyframe_poses"],
         keyframe_intrinsics=tuple(Intrinsics(**k) for k in metadata["keyframe_intrinsics"]),
         descriptor=arrays["descriptor"], descriptor_kind=metadata["descriptor_kind"],

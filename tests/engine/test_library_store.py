@@ -26,7 +26,7 @@ def assert_same_entry(a: LibraryEntry, b: LibraryEntry) -> None:
         x, y = getattr(a.model, field), getattr(b.model, field)
         assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), field
     assert a.model.spec == b.model.spec
-    for field in ("name", "category", "voxel_size", "keyframe_intrinsics", "descriptor_kind", "provenance"):
+    for field in ("name", "category", "voxel_size", "fpfh_radius", "keyframe_intrinsics", "descriptor_kind", "provenance"):
         assert getattr(a, field) == getattr(b, field), field
 
 

@@ -35,6 +35,7 @@ def random_entry(rng: np.random.Generator, name: str = "mug_a", category: str = 
         name=name, category=category, model=model, box_lower=np.array([-0.05, -0.04, 0.0]),
         box_upper=np.array([0.05, 0.04, 0.1]) + rng.uniform(0, 1e-3, 3), points=rng.normal(size=(points, 3)) * 0.05,
         normals=normals, voxel_size=float(rng.uniform(0.002, 0.004)), fpfh=rng.uniform(0, 100, (33, points)),
+        fpfh_radius=float(rng.uniform(0.01, 0.02)),
         keyframe_poses=poses, keyframe_intrinsics=tuple(INTRINSICS for _ in range(keyframes)),
         descriptor=descriptor, descriptor_kind="test-kind",
         provenance=Provenance(source="run", run_folder="/runs/a", instance_id=7, created_utc="2026-01-02T03:04:05Z",

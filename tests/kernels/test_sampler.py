@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 import taichi as ti
@@ -41,7 +43,7 @@ def _schedule(rng, objects=4, max_keyframes=6, frames=3, height=48, width=64):
 
 
 def _run(dtype, store, schedule, rays, seed, step, sigma=0.05 / 3):
-    runtime.init("cpu")
+    runtime.init(os.environ.get("PRIORMAP_TEST_BACKEND", "cpu"))
     rgb, depth, instance, pose = store
     keyframes, boxes, object_instance, object_slot, world_to_cube = schedule
     batch = RayBatch(len(object_instance), rays, S, dtype)

@@ -1,0 +1,142 @@
+"""`tools/benchmark.py mapper`: ms per frame of the whole mapper, by phase, at a chosen scale.
+
+Input is either a sequence folder (`--dataset`) or a synthetic stream (`--synthetic-objects K`):
+K textured spheres on a floor seen by a slowly orbiting camera, ray-cast analytically in numpy
+before timing starts, so the benchmark needs neither MuJoCo nor stored data (the GPU machine has
+neither). The first `--warmup` frames (kernel compiles, object creation) are excluded from the
+statistics.
+"""
+import argparse
+import json
+import time
+
+import numpy as np
+
+from engine.backend import select
+from engine.camera import Intrinsics
+from engine.config import load_config, to_dict
+from engine.datasets import Frame
+
+
+def _look_at(eye, target):
+    forward = target - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, down, forward], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def synthetic_frames(objects: int, frames: int, width: int, height: int, seed: int = 0):
+    """Frames of `objects` spheres (radius 4-8 cm, a colour pattern each) on the plane z = 0."""
+    rng = np.random.default_rng(seed)
+    columns = int(np.ceil(np.sqrt(objects * 2)))
+    rows = int(np.ceil(objects / columns))
+    spacing = 0.22
+    centres, radii = [], []
+    for k in range(objects):
+        r = rng.uniform(0.04, 0.08)
+        x = (k % columns - (columns - 1) / 2) * spacing
+        y = (k // columns - (rows - 1) / 2) * spacing
+        centres.append((x, y, r))
+        radii.append(r)
+    centres, radii = np.array(centres), np.array(radii)
+    colours = rng.uniform(0.2, 0.9, (objects, 2, 3))
+    fx = fy = 0.5 * height / np.tan(np.radians(30.0))
+    intrinsics = Intrinsics(fx, fy, width / 2 - 0.5, height / 2 - 0.5, width, height)
+    u, v = np.meshgrid(np.arange(width), np.arange(height))
+    camera_rays = np.stack([(u - intrinsics.cx) / fx, (v - intrinsics.cy) / fy, np.ones_like(u, float)], -1)
+    extent = max(columns, rows) * spacing
+    result = []
+    for index in range(frames):
+        angle = 0.6 * index / max(frames - 1, 1)
+        eye = np.array([np.cos(angle) * 0.9 * extent, np.sin(angle) * 0.9 * extent, 0.7 * extent])
+        pose = _look_at(eye, np.zeros(3))
+        directions = camera_rays.reshape(-1, 3) @ pose[:3, :3].T
+        depth = np.full(len(directions), np.inf)
+        instance = np.zeros(len(directions), np.int32)
+        hit_point = np.zeros_like(directions)
+        # floor z = 0
+        t_floor = -eye[2] / directions[:, 2]
+        floor = t_floor > 0
+        depth[floor] = t_floor[floor]
+        for k in range(objects):
+            offset = eye - centres[k]
+            b = directions @ offset
+            a = np.einsum("ij,ij->i", directions, directions)
+            c = offset @ offset - radii[k] ** 2
+            disc = b * b - a * c
+            hit = disc > 0
+            t = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+            closer = hit & (t > 0) & (t < depth)
+            depth[closer] = t[closer]
+            instance[closer] = k + 1
+        valid = np.isfinite(depth)
+        hit_point[valid] = eye + directions[valid] * depth[valid, None]
+        rgb = np.full((len(directions), 3), 0.5)
+        checker = (np.floor(hit_point[:, 0] * 10) + np.floor(hit_point[:, 1] * 10)) % 2
+        rgb[instance == 0] = (0.35 + 0.3 * checker[instance == 0])[:, None]
+        for k in range(objects):
+            mask = instance == k + 1
+            stripe = (np.floor((hit_point[mask, 2]) / radii[k] * 4) % 2).astype(int)
+            rgb[mask] = colours[k][stripe]
+        result.append(Frame(index=index, rgb=rgb.reshape(height, width, 3).astype(np.float32),
+                            depth=np.where(valid, depth, 0.0).reshape(height, width).astype(np.float32),
+                            instance=instance.reshape(height, width), semantic=None, T_wc=pose,
+                            intrinsics=intrinsics))
+    return result, intrinsics
+
+
+def main(argv) -> int:
+    parser = argparse.ArgumentParser(prog="tools/benchmark.py mapper", description=__doc__)
+    parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu", help="compute backend")
+    parser.add_argument("--dataset", default=None, help="sequence folder to map instead of the synthetic stream")
+    parser.add_argument("--synthetic-objects", type=int, default=50, help="objects of the synthetic stream (count)")
+    parser.add_argument("--frames", type=int, default=20, help="frames to map (count)")
+    parser.add_argument("--warmup", type=int, default=5, help="first frames excluded from the statistics (count)")
+    parser.add_argument("--width", type=int, default=640, help="synthetic image width (pixels)")
+    parser.add_argument("--height", type=int, default=480, help="synthetic image height (pixels)")
+    parser.add_argument("--preset", choices=("paper", "fast"), default="paper", help="mapper settings")
+    parser.add_argument("--config", default=None, help="JSON overrides of MapperConfig")
+    parser.add_argument("--json", default=None, help="also write the results to this JSON file")
+    args = parser.parse_args(argv)
+    backend = select(args.backend)
+    config = load_config(args.config, preset=None if args.preset == "paper" else args.preset, backend=args.backend)
+    if args.dataset:
+        from engine.datasets import open_sequence
+        sequence = open_sequence(args.dataset)
+        frames = [sequence[i] for i in range(min(args.frames, len(sequence)))]
+        intrinsics = sequence.intrinsics
+    else:
+        frames, intrinsics = synthetic_frames(args.synthetic_objects, args.frames, args.width, args.height)
+    from engine.mapper import Mapper
+    mapper = Mapper(config, intrinsics, intrinsics.height, intrinsics.width, warp_device=backend.warp_device)
+    rows = []
+    for frame in frames:
+        start = time.perf_counter()
+        report = mapper.step(frame)
+        total = (time.perf_counter() - start) * 1e3
+        rows.append({**report.timings_ms, "total": total, "objects": len(mapper.records)})
+    steady = rows[args.warmup:] or rows
+    phases = ("data", "warp", "optimisation", "total")
+    median = {phase: float(np.median([row[phase] for row in steady])) for phase in phases}
+    objects = steady[-1]["objects"] + (1 if mapper.background_record is not None else 0)
+    rays = config.sampling.rays_per_object * len(mapper.records) + (
+        config.background.rays if mapper.background_record is not None else 0)
+    samples = rays * config.sampling.samples_per_ray * config.optim.steps_per_frame
+    samples_per_s = samples / (median["optimisation"] / 1e3)
+    print(f"mapper benchmark, backend {args.backend}, {len(frames)} frames ({len(steady)} timed), "
+          f"{objects} models incl. background, {rays} rays/step, {config.optim.steps_per_frame} steps/frame")
+    print("| phase | median ms/frame |")
+    print("|---|---|")
+    for phase in phases:
+        print(f"| {phase} | {median[phase]:.1f} |")
+    print(f"samples/s (optimisation): {samples_per_s / 1e6:.2f} M")
+    if args.json:
+        from engine.atomic_io import write_json
+        write_json(args.json, {"median_ms": median, "rows": rows, "models": objects, "rays_per_step": rays,
+                               "samples_per_s": samples_per_s, "backend": args.backend, "config": to_dict(config)})
+    return 0
