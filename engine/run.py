@@ -121,6 +121,7 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
         checkpoints.save(checkpoint_path, arrays, {"mapper": header, "timings": per_frame, "losses": loss_log})
         write_text(out_dir / "losses.jsonl", "".join(json.dumps(row) + "\n" for row in loss_log))
 
+    skipped_logged: set[int] = set()
     run_start = time.perf_counter()
     with _progress(total, progress) as bar:
         task = bar.add_task("frames", total=total, completed=start_frame, rate=0.0)
@@ -136,10 +137,10 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
                                  "created": report.created, "grew": report.grew,
                                  "skipped": {str(k): v for k, v in report.skipped.items()}})
                 for instance_id, pixels in report.skipped.items():
-                    if progress is False:
-                        continue
-                    bar.console.log(f"frame {index}: instance {instance_id} skipped ({pixels} mask pixels < "
-                                    f"{config.objects.min_mask_pixels})")
+                    if instance_id not in skipped_logged:
+                        skipped_logged.add(instance_id)
+                        log(f"frame {index}: instance {instance_id} skipped: {pixels} mask pixels < "
+                            f"{config.objects.min_mask_pixels} (logged once per instance)")
             else:
                 fused_s = mapper.step(frame)
                 timings = {"data": load_ms, "fusion": float(fused_s) * 1e3}

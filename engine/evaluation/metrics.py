@@ -19,12 +19,19 @@ Two protocols are computed side by side:
   vertices to remove any impact from this sampling").
 
 Seen parts (supplementary "Evaluation metrics", ESLAM `src/tools/cull_mesh.py`, idiap/ESLAM):
-GT vertices never seen in any input frame are culled; a face is kept when any of its vertices is
-seen (ESLAM keeps faces not *all* of whose vertices are culled) and the kept vertices are those of
-kept faces. Accuracy on seen parts measures R against the culled G, as ESLAM and the paper do.
-In the surface protocol the GT mesh is first subdivided (edges <= a few mm/cm) so the kept faces
-follow the seen region, the samples are culled individually (completion uses seen samples only)
-and a face is also kept when one of its seen samples lies on it.
+both meshes are culled with the input frames by the same rule and tolerance tau
+(`engine.evaluation.visibility`): a point is unseen when no frame sees it within D_input + tau.
+ESLAM culls the *reconstruction* this way ("remove points at a depth D_rec > D_input + tau,
+where D_rec is the depth of reprojected mesh points") and evaluates it against the culled GT, so a
+surface reconstructed where the video never looked (the bottom of a bowl standing on a table, a
+hallucinated back side) counts neither for nor against the seen-part numbers; it does count in
+the whole-object numbers. The rule, applied to each mesh alike: a face is kept when any of its
+vertices is seen (ESLAM keeps the faces not *all* of whose vertices are culled), the kept vertices
+are those of kept faces (vertex protocol). In the surface protocol each mesh is first subdivided
+(edges <= a few mm/cm) so the kept faces follow the seen region, its samples are culled
+individually and a face is also kept when one of its seen samples lies on it. Seen accuracy:
+seen reconstruction samples -> culled GT surface; seen completion: seen GT samples -> culled
+reconstruction surface.
 
 An object with no reconstruction (no file, or a mesh without area) has accuracy and completion
 ``None`` (JSON null: undefined, the distance to an empty set is infinite) and completion ratios
@@ -125,21 +132,25 @@ def distance_metrics(accuracy_distances: np.ndarray | None, completion_distances
 
 
 @dataclasses.dataclass(frozen=True)
-class GTVisibility:
-    """Which parts of a `PreparedGT` were seen in the input video (True = seen)."""
+class MeshVisibility:
+    """Which parts of a `PreparedMesh` were seen in the input video (True = seen)."""
 
     vertices: np.ndarray
-    """[V] bool over the original GT mesh's vertices (vertex protocol)."""
+    """[V] bool over the original mesh's vertices (vertex protocol)."""
     dense_vertices: np.ndarray
     """[V'] bool over the subdivided mesh's vertices (surface protocol)."""
     points: np.ndarray
     """[N] bool over the surface samples (surface protocol)."""
 
+    @classmethod
+    def everything(cls, mesh: "PreparedMesh") -> "MeshVisibility":
+        return mesh.split_visibility(np.ones(mesh.query_count, dtype=bool))
+
 
 @dataclasses.dataclass(frozen=True)
-class PreparedGT:
-    """A GT mesh made ready for evaluation: the original (vertex protocol), a subdivided copy and
-    dense deterministic samples on it (surface protocol)."""
+class PreparedMesh:
+    """A mesh made ready for evaluation (GT or reconstruction alike): the original (vertex
+    protocol), a subdivided copy and dense deterministic samples on it (surface protocol)."""
 
     mesh: trimesh.Trimesh
     dense: trimesh.Trimesh
@@ -148,29 +159,52 @@ class PreparedGT:
 
     @classmethod
     def from_mesh(cls, mesh: trimesh.Trimesh, *, density_per_m2: float, max_edge_m: float, seed: int,
-                  max_points: int, what: str = "GT mesh") -> "PreparedGT":
+                  max_points: int, what: str = "GT mesh") -> "PreparedMesh":
         if not has_surface(mesh):
-            raise EvaluationError(f"{what}: ground-truth mesh has no triangles with area")
+            raise EvaluationError(f"{what}: mesh has no triangles with area")
         vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge_m,
                                                            max_iter=32)
         dense = trimesh.Trimesh(vertices, faces, process=False)
         points, face_index = sample_surface(dense, density_per_m2, seed, max_points, what)
         return cls(mesh=mesh, dense=dense, points=points, face_index=face_index)
 
+    @classmethod
+    def optional(cls, mesh: trimesh.Trimesh | None, **settings) -> "PreparedMesh | None":
+        """`from_mesh` for a reconstruction, None when it has no surface (counts as missing)."""
+        return cls.from_mesh(mesh, **settings) if has_surface(mesh) else None
+
+    @property
+    def query_count(self) -> int:
+        return len(self.mesh.vertices) + len(self.dense.vertices) + len(self.points)
+
     def visibility_queries(self) -> np.ndarray:
         """All points whose visibility the seen-part protocol needs, in `split_visibility` order."""
         return np.concatenate([np.asarray(self.mesh.vertices, dtype=np.float64),
                                np.asarray(self.dense.vertices, dtype=np.float64), self.points])
 
-    def split_visibility(self, seen: np.ndarray) -> GTVisibility:
+    def split_visibility(self, seen: np.ndarray) -> MeshVisibility:
         """Cut a mask over `visibility_queries()` into its three parts."""
         n_vertices, n_dense = len(self.mesh.vertices), len(self.dense.vertices)
         seen = np.asarray(seen, dtype=bool)
-        if seen.shape != (n_vertices + n_dense + len(self.points),):
-            raise EvaluationError(f"visibility mask has shape {seen.shape}, expected "
-                                  f"({n_vertices + n_dense + len(self.points)},)")
-        return GTVisibility(vertices=seen[:n_vertices], dense_vertices=seen[n_vertices:n_vertices + n_dense],
-                            points=seen[n_vertices + n_dense:])
+        if seen.shape != (self.query_count,):
+            raise EvaluationError(f"visibility mask has shape {seen.shape}, expected ({self.query_count},)")
+        return MeshVisibility(vertices=seen[:n_vertices], dense_vertices=seen[n_vertices:n_vertices + n_dense],
+                              points=seen[n_vertices + n_dense:])
+
+    def seen_surface(self, visibility: MeshVisibility) -> trimesh.Trimesh | None:
+        """The culled surface: subdivided faces with a seen vertex or a seen sample on them."""
+        keep = seen_faces(self.dense.faces, visibility.dense_vertices)
+        keep[self.face_index[visibility.points]] = True
+        return self.dense.submesh([np.flatnonzero(keep)], append=True) if keep.any() else None
+
+    def seen_vertices(self, visibility: MeshVisibility) -> np.ndarray:
+        """[K, 3] the vertices of original faces with a seen vertex (ESLAM's culled mesh)."""
+        kept_faces = np.asarray(self.mesh.faces)[seen_faces(self.mesh.faces, visibility.vertices)]
+        return np.asarray(self.mesh.vertices, dtype=np.float64)[np.unique(kept_faces.reshape(-1))]
+
+
+PreparedGT = PreparedMesh
+"""The earlier name, kept for callers that prepare ground truth."""
 
 
 def seen_faces(faces: np.ndarray, seen_vertices: np.ndarray) -> np.ndarray:
@@ -178,74 +212,80 @@ def seen_faces(faces: np.ndarray, seen_vertices: np.ndarray) -> np.ndarray:
     return np.asarray(seen_vertices, dtype=bool)[np.asarray(faces)].any(axis=1)
 
 
-def _seen_surface(gt: PreparedGT, visibility: GTVisibility) -> trimesh.Trimesh | None:
-    """The culled GT surface: subdivided faces with a seen vertex or a seen sample on them."""
-    keep = seen_faces(gt.dense.faces, visibility.dense_vertices)
-    keep[gt.face_index[visibility.points]] = True
-    return gt.dense.submesh([np.flatnonzero(keep)], append=True) if keep.any() else None
+def _part_metrics(rec_points: np.ndarray | None, rec_surface: trimesh.Trimesh | None,
+                  gt_points: np.ndarray, gt_surface: trimesh.Trimesh | None, thresholds_m: Sequence[float]) -> dict:
+    """Surface-protocol metrics of one part: rec samples -> GT surface, GT samples -> rec surface."""
+    if gt_surface is None or not len(gt_points):
+        return distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
+    if rec_surface is None or rec_points is None or not len(rec_points):
+        return distance_metrics(None, None, thresholds_m, len(gt_points))
+    return distance_metrics(point_to_surface_distance(gt_surface, rec_points),
+                            point_to_surface_distance(rec_surface, gt_points), thresholds_m, len(gt_points))
 
 
-def surface_metrics(reconstruction: trimesh.Trimesh | None, gt: PreparedGT, *,
-                    visibility: GTVisibility | None, thresholds_m: Sequence[float],
-                    density_per_m2: float, seed: int, max_points: int, what: str = "reconstruction") -> dict:
-    """Surface protocol: {"whole": metrics, "seen": metrics (only when `visibility` is given)}.
+def surface_metrics(reconstruction: PreparedMesh | None, gt: PreparedMesh, *,
+                    gt_visibility: MeshVisibility | None, rec_visibility: MeshVisibility | None = None,
+                    thresholds_m: Sequence[float], parts: Sequence[str] = ("whole", "seen")) -> dict:
+    """Surface protocol: {"whole": metrics, "seen": metrics (only with `gt_visibility`)}.
 
-    The reconstruction is sampled once; its distances to the GT points serve both parts (the
-    seen GT points are a subset of the whole GT points).
+    Seen part: the culled reconstruction (its seen samples, its faces with a seen vertex or
+    sample; `rec_visibility`, required with `gt_visibility` when there is a reconstruction)
+    against the culled GT. `parts` limits the work to the parts named.
     """
-    seen_points = None if visibility is None else visibility.points
-    seen_surface = None if visibility is None else _seen_surface(gt, visibility)
-    parts = {"whole": (gt.dense, np.ones(len(gt.points), dtype=bool))}
-    if visibility is not None:
-        parts["seen"] = (seen_surface, seen_points if seen_surface is not None else np.zeros(len(gt.points), bool))
-    if not has_surface(reconstruction):
-        return {part: distance_metrics(None, None, thresholds_m, int(mask.sum())) for part, (_, mask) in parts.items()}
-    rec_points, _ = sample_surface(reconstruction, density_per_m2, seed, max_points, what)
-    completion = point_to_surface_distance(reconstruction, gt.points)
     result = {}
-    for part, (surface, mask) in parts.items():
-        if surface is None or not mask.any():
-            result[part] = distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
-        else:
-            result[part] = distance_metrics(point_to_surface_distance(surface, rec_points), completion[mask],
-                                            thresholds_m, int(mask.sum()))
+    if "whole" in parts:
+        result["whole"] = _part_metrics(None if reconstruction is None else reconstruction.points,
+                                        None if reconstruction is None else reconstruction.dense,
+                                        gt.points, gt.dense, thresholds_m)
+    if gt_visibility is not None and "seen" in parts:
+        rec_points = rec_surface = None
+        if reconstruction is not None:
+            if rec_visibility is None:
+                raise EvaluationError("seen-part metrics need the reconstruction's visibility too "
+                                      "(the reconstruction is culled like the GT)")
+            rec_points = reconstruction.points[rec_visibility.points]
+            rec_surface = reconstruction.seen_surface(rec_visibility)
+        result["seen"] = _part_metrics(rec_points, rec_surface, gt.points[gt_visibility.points],
+                                       gt.seen_surface(gt_visibility), thresholds_m)
     return result
 
 
-def vertex_metrics(reconstruction: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, *,
-                   seen_vertices: np.ndarray | None, thresholds_m: Sequence[float]) -> dict:
-    """The paper's vertex protocol: {"whole": metrics, "seen": metrics (when `seen_vertices` is given)}.
+def _vertex_part(rec_vertices: np.ndarray | None, gt_vertices: np.ndarray, thresholds_m: Sequence[float]) -> dict:
+    if not len(gt_vertices):
+        return distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
+    if rec_vertices is None or not len(rec_vertices):
+        return distance_metrics(None, None, thresholds_m, len(gt_vertices))
+    return distance_metrics(nearest_point_distance(gt_vertices, rec_vertices),
+                            nearest_point_distance(rec_vertices, gt_vertices), thresholds_m, len(gt_vertices))
 
-    Seen part: GT vertices of faces with at least one seen vertex (ESLAM's culled mesh).
+
+def vertex_metrics(reconstruction: PreparedMesh | None, gt: PreparedMesh, *,
+                   gt_visibility: MeshVisibility | None, rec_visibility: MeshVisibility | None = None,
+                   thresholds_m: Sequence[float]) -> dict:
+    """The paper's vertex protocol: {"whole": metrics, "seen": metrics (with `gt_visibility`)}.
+
+    Seen part: vertices of the faces with at least one seen vertex (ESLAM's culled mesh), of the
+    reconstruction and of the GT alike.
     """
-    gt_vertices = np.asarray(gt_mesh.vertices, dtype=np.float64)
-    parts = {"whole": gt_vertices}
-    if seen_vertices is not None:
-        kept_faces = np.asarray(gt_mesh.faces)[seen_faces(gt_mesh.faces, seen_vertices)]
-        parts["seen"] = gt_vertices[np.unique(kept_faces.reshape(-1))]
-    result = {}
-    for part, vertices in parts.items():
-        if not len(vertices):
-            result[part] = distance_metrics(np.zeros(0), np.zeros(0), thresholds_m, 0)
-        elif reconstruction is None or len(reconstruction.vertices) == 0:
-            result[part] = distance_metrics(None, None, thresholds_m, len(vertices))
-        else:
-            rec_vertices = np.asarray(reconstruction.vertices, dtype=np.float64)
-            result[part] = distance_metrics(nearest_point_distance(vertices, rec_vertices),
-                                            nearest_point_distance(rec_vertices, vertices), thresholds_m,
-                                            len(vertices))
+    rec_vertices = None if reconstruction is None else np.asarray(reconstruction.mesh.vertices, dtype=np.float64)
+    result = {"whole": _vertex_part(rec_vertices, np.asarray(gt.mesh.vertices, dtype=np.float64), thresholds_m)}
+    if gt_visibility is not None:
+        seen_rec = None
+        if reconstruction is not None:
+            if rec_visibility is None:
+                raise EvaluationError("seen-part metrics need the reconstruction's visibility too")
+            seen_rec = reconstruction.seen_vertices(rec_visibility)
+        result["seen"] = _vertex_part(seen_rec, gt.seen_vertices(gt_visibility), thresholds_m)
     return result
 
 
-def all_metrics(reconstruction: trimesh.Trimesh | None, gt: PreparedGT, *, visibility: GTVisibility | None,
-                thresholds_m: Sequence[float], density_per_m2: float, seed: int, max_points: int,
-                what: str = "reconstruction") -> dict:
+def all_metrics(reconstruction: PreparedMesh | None, gt: PreparedMesh, *, gt_visibility: MeshVisibility | None,
+                rec_visibility: MeshVisibility | None = None, thresholds_m: Sequence[float]) -> dict:
     """{"surface": {"whole": m, "seen": m}, "vertex": {...}} for one mesh pair ("seen" only with
-    `visibility`)."""
-    return {"surface": surface_metrics(reconstruction, gt, visibility=visibility, thresholds_m=thresholds_m,
-                                       density_per_m2=density_per_m2, seed=seed, max_points=max_points, what=what),
-            "vertex": vertex_metrics(reconstruction, gt.mesh,
-                                     seen_vertices=None if visibility is None else visibility.vertices,
+    `gt_visibility`; then `rec_visibility` too, unless `reconstruction` is None)."""
+    return {"surface": surface_metrics(reconstruction, gt, gt_visibility=gt_visibility,
+                                       rec_visibility=rec_visibility, thresholds_m=thresholds_m),
+            "vertex": vertex_metrics(reconstruction, gt, gt_visibility=gt_visibility, rec_visibility=rec_visibility,
                                      thresholds_m=thresholds_m)}
 
 
@@ -255,16 +295,22 @@ def mesh_metrics(reconstruction: trimesh.Trimesh | None, gt: trimesh.Trimesh, *,
                  max_edge_m: float = 0.01, seed: int = 0, max_points: int = 2_000_000) -> dict:
     """One-call evaluation of `reconstruction` against `gt`, both protocols.
 
-    `seen(points [N, 3]) -> bool [N]` tells which GT points were seen in the input video (e.g.
+    `seen(points [N, 3]) -> bool [N]` tells which points were seen in the input video (e.g.
     `engine.evaluation.visibility.SeenOracle.seen`); when given, the result also has the seen-part
-    metrics. Returns {"surface": {"whole": m, "seen": m}, "vertex": {...}} with m as
-    `distance_metrics` (acc_cm, comp_cm, cr_<t>_pct, reconstructed, n_gt_points, n_rec_points).
+    metrics, for which the GT and the reconstruction are both culled with it. Returns
+    {"surface": {"whole": m, "seen": m}, "vertex": {...}} with m as `distance_metrics` (acc_cm,
+    comp_cm, cr_<t>_pct, reconstructed, n_gt_points, n_rec_points).
     """
-    prepared = PreparedGT.from_mesh(gt, density_per_m2=density_per_m2, max_edge_m=max_edge_m, seed=seed,
-                                    max_points=max_points)
-    visibility = None if seen is None else prepared.split_visibility(seen(prepared.visibility_queries()))
-    return all_metrics(reconstruction, prepared, visibility=visibility, thresholds_m=thresholds_m,
-                       density_per_m2=density_per_m2, seed=seed, max_points=max_points)
+    settings = dict(density_per_m2=density_per_m2, max_edge_m=max_edge_m, max_points=max_points)
+    prepared_gt = PreparedMesh.from_mesh(gt, seed=seed, what="GT mesh", **settings)
+    prepared_rec = PreparedMesh.optional(reconstruction, seed=seed, what="reconstruction", **settings)
+    gt_visibility = rec_visibility = None
+    if seen is not None:
+        gt_visibility = prepared_gt.split_visibility(seen(prepared_gt.visibility_queries()))
+        if prepared_rec is not None:
+            rec_visibility = prepared_rec.split_visibility(seen(prepared_rec.visibility_queries()))
+    return all_metrics(prepared_rec, prepared_gt, gt_visibility=gt_visibility, rec_visibility=rec_visibility,
+                       thresholds_m=thresholds_m)
 
 
 def mean_metrics(per_object: Mapping[int, dict], thresholds_m: Sequence[float]) -> dict:

@@ -5,6 +5,9 @@ frame), `scene.ply` (the whole reconstructed scene: objects + background). Groun
 with their world-frame GT meshes; `scene_mesh` = the whole scene, objects + floor + walls, as
 `scenes.generator` writes it) read through `engine.datasets`.
 
+Seen parts: the GT meshes and the reconstructed meshes are culled alike, with the frames the run
+used (`dataset.frames` of its config.json; every `frame_stride`-th), see `engine.evaluation.metrics`.
+
 Object level: every GT object listed in scene.json is evaluated; one without a reconstructed
 mesh counts as fully incomplete (see `engine.evaluation.metrics`). A reconstructed
 `obj_<id>.ply` whose id is not a GT object is refused. Scene level: the GT scene mesh against the
@@ -21,7 +24,7 @@ import numpy as np
 import trimesh
 
 from engine.evaluation.config import EvaluationConfig
-from engine.evaluation.metrics import (PROTOCOLS, EvaluationError, PreparedGT, all_metrics, has_surface,
+from engine.evaluation.metrics import (PROTOCOLS, EvaluationError, PreparedMesh, all_metrics, has_surface,
                                        mean_metrics)
 from engine.evaluation.visibility import SeenOracle
 
@@ -130,44 +133,62 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
             f"was the run made from this sequence?")
 
     started = time.perf_counter()
-    say(f"preparing {len(gt_objects)} GT object meshes")
+    say(f"preparing {len(gt_objects)} GT object meshes and their reconstructions")
+    object_settings = dict(density_per_m2=config.object_density_per_m2, max_edge_m=config.object_face_max_edge_m,
+                           max_points=config.max_points)
     prepared = {
-        k: PreparedGT.from_mesh(load_mesh(Path(info.mesh), f"GT object {k} ({info.name})"),
-                                density_per_m2=config.object_density_per_m2, max_edge_m=config.object_face_max_edge_m,
-                                seed=config.seed + k, max_points=config.max_points,
-                                what=f"GT object {k} ({info.name})")
+        k: PreparedMesh.from_mesh(load_mesh(Path(info.mesh), f"GT object {k} ({info.name})"), seed=config.seed + k,
+                                  what=f"GT object {k} ({info.name})", **object_settings)
         for k, info in sorted(gt_objects.items())}
     reconstructions = {k: load_mesh(path, f"reconstructed object {k}") for k, path in rec_paths.items()}
+    prepared_rec = {k: PreparedMesh.optional(mesh, seed=config.seed + k, what=f"reconstructed object {k}",
+                                             **object_settings)
+                    for k, mesh in reconstructions.items()}
+    prepared_rec = {k: mesh for k, mesh in prepared_rec.items() if mesh is not None}
 
     scene_path = _scene_mesh_path(sequence)
-    scene_gt = None
+    scene_gt = scene_rec = None
+    rec_scene_file = None
     if config.evaluate_scene and scene_path is not None:
-        say("preparing the GT scene mesh")
-        scene_gt = PreparedGT.from_mesh(load_mesh(scene_path, "GT scene mesh"),
-                                        density_per_m2=config.scene_density_per_m2,
-                                        max_edge_m=config.scene_face_max_edge_m, seed=config.seed,
-                                        max_points=config.max_points, what="GT scene")
+        say("preparing the GT scene mesh and the reconstructed scene")
+        scene_settings = dict(density_per_m2=config.scene_density_per_m2, max_edge_m=config.scene_face_max_edge_m,
+                              max_points=config.max_points, seed=config.seed)
+        scene_gt = PreparedMesh.from_mesh(load_mesh(scene_path, "GT scene mesh"), what="GT scene", **scene_settings)
+        rec_scene_path = run_dir / "scene.ply"
+        rec_scene_file = load_mesh(rec_scene_path, "reconstructed scene") if rec_scene_path.is_file() else None
+        rec_scene = rec_scene_file if rec_scene_file is not None else _concatenate(list(reconstructions.values()))
+        scene_rec = PreparedMesh.optional(rec_scene, what="reconstructed scene", **scene_settings)
     elif config.evaluate_scene:
         say("no scene_mesh in scene.json: scene-level metrics skipped")
 
-    oracle = SeenOracle(sequence, frame_stride=config.frame_stride, backend=config.backend)
-    say(f"culling unseen GT points over {len(sequence)} frames (stride {config.frame_stride})")
-    groups = [([prepared[k].visibility_queries() for k in prepared], config.tau_object_m)]
+    run_frames = run_config["dataset"].get("frames")
+    oracle = SeenOracle(sequence, frame_stride=config.frame_stride, backend=config.backend,
+                        max_frames=int(run_frames) if isinstance(run_frames, int) and run_frames > 0 else None)
+    say(f"culling unseen GT and reconstructed points over {min(len(sequence), oracle.max_frames)} frames "
+        f"(stride {config.frame_stride})")
+    object_keys = list(prepared) + [("rec", k) for k in prepared_rec]
+    object_queries = [prepared[k].visibility_queries() for k in prepared] + \
+        [prepared_rec[k].visibility_queries() for k in prepared_rec]
+    groups = [(object_queries, config.tau_object_m)]
+    scene_meshes = [m for m in (scene_gt, scene_rec) if m is not None]
     if scene_gt is not None:
-        groups.append(([scene_gt.visibility_queries()], config.tau_scene_m))
+        groups.append(([m.visibility_queries() for m in scene_meshes], config.tau_scene_m))
     masks = oracle.seen_groups(groups)
     frames_used = oracle.frames_used
-    visibility = {k: prepared[k].split_visibility(mask) for k, mask in zip(prepared, masks[0])}
+    object_masks = dict(zip(object_keys, masks[0]))
+    visibility = {k: prepared[k].split_visibility(object_masks[k]) for k in prepared}
+    rec_visibility = {k: prepared_rec[k].split_visibility(object_masks[("rec", k)]) for k in prepared_rec}
 
     say("object metrics")
     per_object = {}
     for k, gt in prepared.items():
         info = gt_objects[k]
-        metrics = all_metrics(reconstructions.get(k), gt, visibility=visibility[k], thresholds_m=config.thresholds_m,
-                              density_per_m2=config.object_density_per_m2, seed=config.seed + k,
-                              max_points=config.max_points, what=f"reconstructed object {k}")
+        metrics = all_metrics(prepared_rec.get(k), gt, gt_visibility=visibility[k],
+                              rec_visibility=rec_visibility.get(k), thresholds_m=config.thresholds_m)
         per_object[k] = {"name": info.name, "category": info.category, "reconstructed": k in reconstructions,
-                         "seen_gt_area_pct": _seen_area_pct(gt, visibility[k]), **metrics}
+                         "seen_gt_area_pct": _seen_area_pct(visibility[k]),
+                         "seen_rec_area_pct": _seen_area_pct(rec_visibility[k]) if k in rec_visibility else None,
+                         **metrics}
     object_mean = {protocol: {part: mean_metrics({k: m[protocol][part] for k, m in per_object.items()},
                                                  config.thresholds_m)
                               for part in ("seen", "whole")}
@@ -176,11 +197,18 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
     scene = None
     if scene_gt is not None:
         say("scene metrics")
-        scene = _scene_metrics(run_dir, scene_gt, scene_gt.split_visibility(masks[1][0]), reconstructions, config)
+        scene_visibility = [m.split_visibility(mask) for m, mask in zip(scene_meshes, masks[1])]
+        scene_rec_visibility = scene_visibility[1] if scene_rec is not None else None
+        scene = {"includes": "background + all objects", "scene_mesh_written": rec_scene_file is not None,
+                 "seen_gt_area_pct": _seen_area_pct(scene_visibility[0]),
+                 "seen_rec_area_pct": None if scene_rec is None else _seen_area_pct(scene_rec_visibility),
+                 **all_metrics(scene_rec, scene_gt, gt_visibility=scene_visibility[0],
+                               rec_visibility=scene_rec_visibility, thresholds_m=config.thresholds_m)}
 
     return {
         "protocols": dict(PROTOCOLS),
-        "parts": {"seen": "GT culled to the parts seen in the input frames (ESLAM rule, tau below)",
+        "parts": {"seen": "GT and reconstruction both culled to the parts seen in the input frames (ESLAM rule, "
+                          "tau below)",
                   "whole": "whole GT meshes"},
         "units": {"acc_cm": "cm", "comp_cm": "cm", "cr_*_pct": "% of GT points"},
         "run": str(run_dir.resolve()),
@@ -199,17 +227,5 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
     }
 
 
-def _seen_area_pct(gt: PreparedGT, visibility) -> float:
+def _seen_area_pct(visibility) -> float:
     return float(100.0 * np.mean(visibility.points)) if len(visibility.points) else 0.0
-
-
-def _scene_metrics(run_dir: Path, gt: PreparedGT, visibility, reconstructions: dict[int, trimesh.Trimesh],
-                   config: EvaluationConfig) -> dict:
-    rec_scene_path = run_dir / "scene.ply"
-    rec_scene_file = load_mesh(rec_scene_path, "reconstructed scene") if rec_scene_path.is_file() else None
-    rec_scene = rec_scene_file if rec_scene_file is not None else _concatenate(list(reconstructions.values()))
-    metrics = all_metrics(rec_scene, gt, visibility=visibility, thresholds_m=config.thresholds_m,
-                          density_per_m2=config.scene_density_per_m2, seed=config.seed,
-                          max_points=config.max_points, what="reconstructed scene")
-    return {"includes": "background + all objects", "scene_mesh_written": rec_scene_file is not None,
-            "seen_gt_area_pct": _seen_area_pct(gt, visibility), **metrics}

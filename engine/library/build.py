@@ -10,7 +10,7 @@ from typing import Sequence
 
 import numpy as np
 
-from engine.camera import Intrinsics
+from engine.camera import Intrinsics, backproject
 from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.registration import (DEFAULT_VOXEL_FRACTION, RegistrationConfig, SurfaceCloud, library_cloud,
                                          voxel_size_for)
@@ -56,6 +56,33 @@ def render_mesh_views(mesh, uv, texture, config: MeshEntryConfig = MeshEntryConf
     poses = orbit_poses(0.5 * (lower + upper), config.distance_factor * float(np.max(upper - lower)), config.views,
                         np.random.default_rng(config.seed), config.elevation_deg)
     return [renderer.render(pose, config.intrinsics) for pose in poses]
+
+
+def cloud_from_views(views: Sequence[RenderedView], voxel_size: float,
+                     config: RegistrationConfig = RegistrationConfig()) -> SurfaceCloud:
+    """An entry cloud from depth views of the object (instance 1), poses in the object frame: what the
+    paper does with depth rendered from a fitted model at its keyframe poses.
+
+    Each view's points get normals estimated within that view and turned towards its camera, which
+    is outward for any surface a camera saw (unlike orienting away from a centroid, wrong inside a
+    mug); the union then goes through `library_cloud`.
+    """
+    import open3d as o3d
+
+    points, normals = [], []
+    for view in views:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+            backproject(view.depth, view.intrinsics, view.T_wc, view.instance == 1)))
+        if len(cloud.points) < 3:
+            continue
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+            radius=config.normal_radius_voxels * voxel_size, max_nn=config.max_neighbours // 3))
+        cloud.orient_normals_towards_camera_location(view.T_wc[:3, 3])
+        points.append(np.asarray(cloud.points))
+        normals.append(np.asarray(cloud.normals))
+    if not points:
+        raise ValueError("cloud_from_views: no view has object depth (instance 1)")
+    return library_cloud(np.concatenate(points), voxel_size, np.concatenate(normals), config)
 
 
 def assemble_entry(name: str, category: str, model: ModelParameters, box_lower, box_upper, cloud: SurfaceCloud,

@@ -30,13 +30,14 @@ import numpy as np
 from engine.library.store import LibraryEntry, as_entries
 
 DEFAULT_THRESHOLD = 0.85
-"""Minimum cosine similarity of a retrieved entry (handcrafted backend). Measured on 48 generator
-objects (8 tabletop categories x 6, 8 ray-cast views per entry, 3 query views each at another
-distance and elevation over a random background): same object 0.72-0.99 (median 0.975, 5th
-percentile 0.86), other objects of the same category median 0.39. At 0.85 the true entry passes for
-95.8 % of queries while 9.9 % of same-category others do (mostly the generator's look-alike
-cardboard boxes, 1-4 % elsewhere); those are left to registration validation, the second filter.
-The paper's 0.7 is for CLIP scores, which live on another scale."""
+"""Minimum cosine similarity of a retrieved entry (handcrafted backend), from
+`engine.library.retrieval_study` on 48 generator objects (8 tabletop categories x 6; 8 ray-cast
+views per entry, 3 query views each, closer and lower, over a random background): the same object
+scores 0.73-0.996 (median 0.976, 5th percentile 0.90), other objects of its category median 0.37.
+At 0.85 the true entry passes for 97.9 % of queries and 9.7 % of same-category others do, nearly
+all of them the generator's look-alike cardboard boxes (box vs other box: median 0.90); those are
+left to registration validation, the second filter. 0.90 would lose 5.6 % of true matches for
+6.0 % false acceptances. The paper's 0.7 is for CLIP scores, which live on another scale."""
 
 
 class DescriptorUnavailable(RuntimeError):

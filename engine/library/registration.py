@@ -3,26 +3,30 @@
 Pipeline (paper §3.2, supplementary "Retrieval and registration"), all open3d:
 
 1. the current view: masked depth back-projected to world points, downsampled with the entry's
-   voxel size, normals estimated and oriented towards the camera, FPFH at the entry's radii;
-2. RANSAC on mutual FPFH matches (point-to-point, edge-length and distance checkers), seeded;
-3. point-to-plane ICP against the entry's stored normals.
+   voxel size, normals estimated and oriented towards the camera, FPFH with the entry's radius;
+2. RANSAC on FPFH matches (point-to-point, edge-length and distance checkers), seeded,
+   `ransac_restarts` times;
+3. point-to-plane ICP (coarse to fine correspondence distances) against the entry's stored normals,
+   started from each RANSAC pose spun about the object's up axis and turned upside down
+   (near-symmetric household objects leave RANSAC with the wrong yaw or upside down);
+4. every refined candidate is validated (below); the best validated one is returned.
 
 The view is the *source* and the entry's cloud the *target*, so open3d's fitness is the fraction of
 current-view points that the library object explains (a partial view of the right object scores
 ~1; the paper's 0.8 threshold only makes sense this way round).
 
-Validation of a pose T_world_object, the rule (`visibility_rule`):
+Validation of a pose T_world_object (the visibility rule):
 
-* fitness >= min_fitness at that pose (ICP correspondence distance);
-* the entry's points that the camera should see are those facing it (normal towards the camera)
-  and kept by open3d's hidden point removal from the camera centre, so the back of the object and
-  self-occluded parts carry no evidence; of those, points projecting outside the image, or onto a
-  pixel outside the mask whose measured depth lies in front of them by more than the tolerance
-  (an occluder: another object, the mask's edge of the frame), are dropped as unobservable;
+* fitness >= min_fitness at that pose (correspondence distance icp_distance_voxels);
+* the entry's points the camera should see are those facing it (normal towards the camera) and
+  kept by open3d's hidden point removal from the camera centre: the back of the object and its
+  self-occluded parts carry no evidence. Of those, points projecting outside the image, or onto a
+  pixel outside the mask whose measured depth is nearer than the point by more than the
+  tolerance (another object occludes it there), are dropped as unobservable;
 * the remaining points go to the Warp reprojection check (kernels/warp/reprojection.py): at least
-  min_in_mask of them must land in the mask (1-pixel window) and at least min_not_in_front must not
-  lie in front of the measured depth by more than the tolerance (2 cm), and there must be at least
-  min_checked_points of them.
+  min_in_mask of them must land in the mask (1-pixel window), at least min_not_in_front must not
+  lie in front of the measured depth by more than the tolerance (2 cm), and there must be at
+  least min_checked_points of them.
 """
 from __future__ import annotations
 
@@ -182,6 +186,16 @@ def _fpfh(cloud, radius: float, config: RegistrationConfig):
         cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=config.max_neighbours))
 
 
+def _nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Index into `points` of the nearest point to each query (open3d's KD-tree search)."""
+    import open3d as o3d
+
+    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(points, np.float64)))
+    search.knn_index()
+    indices, _ = search.knn_search(o3d.core.Tensor(np.ascontiguousarray(queries, np.float64)), 1)
+    return indices.numpy()[:, 0].astype(np.int64)
+
+
 def _feature(fpfh: np.ndarray):
     import open3d as o3d
 
@@ -222,13 +236,19 @@ def library_cloud(points: np.ndarray, voxel_size: float, normals: np.ndarray | N
         raise ValueError(f"library_cloud: points must be [N >= 3, 3], got {points.shape}")
     if normals is not None and np.shape(normals) != points.shape:
         raise ValueError(f"library_cloud: normals must match points {points.shape}, got {np.shape(normals)}")
-    cloud = _cloud(points, normals).voxel_down_sample(voxel_size)
     if normals is None:
+        cloud = _cloud(points).voxel_down_sample(voxel_size)
         _estimate_normals(cloud, voxel_size, config)
         outward = np.asarray(cloud.points) - np.asarray(cloud.points).mean(axis=0)
         estimated = np.asarray(cloud.normals).copy()
         estimated[np.sum(estimated * outward, axis=1) < 0] *= -1
         cloud.normals = o3d.utility.Vector3dVector(estimated)
+    else:
+        # Keep the input sample nearest to each voxel centroid, point and normal: averaging would
+        # cancel the normals of the two sides of a wall thinner than a voxel (a mug's).
+        centroids = np.asarray(_cloud(points).voxel_down_sample(voxel_size).points)
+        nearest = _nearest(points, centroids)
+        cloud = _cloud(points[nearest], np.asarray(normals, np.float64)[nearest])
     unit = np.asarray(cloud.normals)
     unit = unit / np.maximum(np.linalg.norm(unit, axis=1, keepdims=True), 1e-12)
     cloud.normals = o3d.utility.Vector3dVector(unit)
@@ -253,12 +273,12 @@ def view_cloud(view: ObjectView, voxel_size: float, config: RegistrationConfig):
 def register(entry, view: ObjectView, config: RegistrationConfig = RegistrationConfig()) -> RegistrationResult:
     """Align `entry` (engine.library.store.LibraryEntry) to `view` and validate the pose.
 
-    RANSAC runs `ransac_restarts` times (seeds seed, seed + 1, ...), each refined by ICP and
-    validated; the result is the validated restart with the highest fitness (or, if none passes,
-    the best-scoring failure). Restarts matter for near-symmetric objects: an upside-down mug fits
-    the visible surface about as well as the right pose and only the reprojection check rejects
-    it; a mug turned about its axis passes validation (fitness ~0.9, the handle unexplained), and
-    only the comparison of fitness across restarts prefers the right yaw.
+    RANSAC runs `ransac_restarts` times (seeds seed, seed + 1, ...); each pose seeds ICP from
+    `spin_starts` spins (x2 with flips), and every refined candidate is validated. The result is
+    the validated candidate with the highest fitness + in-mask + not-in-front sum, or the
+    best-scoring failure. An upside-down mug fits the visible surface as well as the right pose
+    and only the reprojection check rejects it; a mug turned about its axis passes validation
+    (fitness ~0.9, the handle unexplained), and only the score comparison prefers the right yaw.
     """
     voxel = entry.voxel_size
     source = view_cloud(view, voxel, config)
@@ -276,7 +296,7 @@ def register(entry, view: ObjectView, config: RegistrationConfig = RegistrationC
         starts = [_spin(centre, 2 * np.pi * k / config.spin_starts) @ flip @ coarse.transformation
                   for flip in flips for k in range(max(config.spin_starts, 1))]
         for start in starts:
-            result = validate(entry, view, _refine(source, target, start, voxel, config)[0], config, source=source)
+            result = validate(entry, view, _refine(source, target, start, voxel, config), config, source=source)
             result.ransac_fitness = float(coarse.fitness)
             if best is None or _score(result) > _score(best):
                 best = result
@@ -313,27 +333,26 @@ def _flip(centre: np.ndarray) -> np.ndarray:
     return flip
 
 
-def _refine(source, target, T_object_world: np.ndarray, voxel: float,
-            config: RegistrationConfig) -> tuple[np.ndarray, float]:
-    """Point-to-plane ICP, coarse then fine correspondence distances: (T_world_object, final fitness)."""
+def _refine(source, target, start: np.ndarray, voxel: float, config: RegistrationConfig) -> np.ndarray:
+    """Point-to-plane ICP from `start` (T_object_world), coarse then fine correspondence distances;
+    returns T_world_object. (Starts rarely converge to the same pose, so they are not merged.)"""
     import open3d as o3d
 
     registration = o3d.pipelines.registration
-    transform, fitness = np.asarray(T_object_world), 0.0
+    transform = np.asarray(start)
     for distance in config.icp_distances_voxels:
-        fine = registration.registration_icp(
+        transform = np.asarray(registration.registration_icp(
             source, target, distance * voxel, transform, registration.TransformationEstimationPointToPlane(),
-            registration.ICPConvergenceCriteria(max_iteration=config.icp_iterations))
-        transform, fitness = np.asarray(fine.transformation), float(fine.fitness)
+            registration.ICPConvergenceCriteria(max_iteration=config.icp_iterations)).transformation)
     T_world_object = np.linalg.inv(transform)
     T_world_object[3] = (0.0, 0.0, 0.0, 1.0)
-    return T_world_object, fitness
+    return T_world_object
 
 
 def _score(result: RegistrationResult) -> tuple:
-    """Validated poses first, then by fitness, then by reprojection agreement."""
-    agreement = sum(0.0 if np.isnan(x) else x for x in (result.in_mask, result.not_in_front))
-    return (result.success, round(result.fitness, 3), agreement)
+    """Validated poses first, then by fitness + in-mask + not-in-front fractions (each in [0, 1])."""
+    return (result.success, sum(0.0 if np.isnan(x) else x for x in (result.fitness, result.in_mask,
+                                                                   result.not_in_front)))
 
 
 def _not_attempted(view_points: int, reason: str) -> RegistrationResult:
@@ -408,7 +427,8 @@ def validate(entry, view: ObjectView, T_world_object: np.ndarray, config: Regist
                                        window=config.mask_window, device=config.device)
         in_mask, not_in_front = float(agreement.in_mask), float(agreement.not_in_front)
         if in_mask < config.min_in_mask:
-            reasons.append(f"{in_mask:.1%} of visible entry points reproject into the mask (< {config.min_in_mask:.0%})")
+            reasons.append(f"{in_mask:.1%} of visible entry points reproject into the mask "
+                           f"(< {config.min_in_mask:.0%})")
         if not_in_front < config.min_not_in_front:
             reasons.append(f"{1 - not_in_front:.1%} of visible entry points lie in front of the measured depth "
                            f"(more than {1 - config.min_not_in_front:.0%} allowed)")

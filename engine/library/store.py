@@ -328,7 +328,8 @@ def encode_entry(entry: LibraryEntry) -> tuple[bytes, bytes]:
     arrays = entry._arrays()
     array_bytes = _npz_bytes(arrays)
     metadata = entry._metadata(arrays)
-    metadata["checksums"] = {"arrays_sha256": _sha256(array_bytes), "metadata_sha256": _sha256(canonical_json(metadata))}
+    metadata["checksums"] = {"arrays_sha256": _sha256(array_bytes),
+                             "metadata_sha256": _sha256(canonical_json(metadata))}
     return (json.dumps(metadata, indent=2, sort_keys=True) + "\n").encode("utf-8"), array_bytes
 
 

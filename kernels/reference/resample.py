@@ -10,8 +10,13 @@ mapped new cube -> world -> old cube and takes the trilinearly interpolated valu
 of the same level there. In index units the map is u = M i + (N_l - 1) t with (M, t) the
 new-cube -> old-cube affine map (`relative_transform`). A vertex is inside the old grid when every
 coordinate of u lies in [-INSIDE_TOLERANCE_CELLS, N_l - 1 + INSIDE_TOLERANCE_CELLS] (u is then
-clamped to the grid); a vertex outside takes a fresh value from
-`kernels.reference.init.fresh_grid_values(spec, seed, slot)`. With `reinitialise` every vertex is
+clamped to the grid); a vertex outside takes the old grid's value at the nearest point of the old
+cube (u clamped to the grid) plus a fresh seeded value from
+`kernels.reference.init.fresh_grid_values(spec, seed, slot)`. The paper draws outside vertices
+at random; continuing the boundary value makes the grown region start as what the old box's
+border was — in practice the empty margin around the object — so the rendered object is unchanged
+by the growth (with purely random values the new shell decodes to ~0.5 occupancy and the
+rendered depth of a trained mug jumped by 5 cm). With `reinitialise` every vertex is purely
 fresh (the "reinitialise grids" ablation). AdamW moments of the grids are resampled with the same
 weights (zero outside), or zeroed when `carry_moments` is off or the grid is reinitialised.
 """
@@ -80,12 +85,18 @@ def relative_transform(old_world_to_cube: np.ndarray, new_world_to_cube: np.ndar
 
 def resample_level(level_values: np.ndarray, n: int, linear: np.ndarray, offset: np.ndarray,
                    fresh: np.ndarray | None):
-    """(new level values, inside mask) for one level; `fresh` [n^3] fills outside vertices (None -> 0)."""
+    """(new level values, inside mask) for one level.
+
+    Outside vertices: the clamped old value plus `fresh` [n^3]; with `fresh` None (moments) zero.
+    """
     u = level_vertex_indices(n) @ np.asarray(linear).T + (n - 1) * np.asarray(offset)
     tol = INSIDE_TOLERANCE_CELLS
     inside = np.all((u >= -tol) & (u <= n - 1 + tol), axis=1)
-    values = np.zeros(n**3) if fresh is None else np.array(fresh, np.float64)
-    values[inside] = interpolate_level_at_indices(level_values, n, u[inside])
+    values = interpolate_level_at_indices(level_values, n, u)
+    if fresh is None:
+        values[~inside] = 0.0
+    else:
+        values[~inside] += np.asarray(fresh, np.float64)[~inside]
     return values, inside
 
 

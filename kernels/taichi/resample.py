@@ -2,8 +2,8 @@
 
 Twin of `kernels.reference.resample` (its docstring is the specification). For the slots given:
 one launch gathers the old grids and their AdamW moments into a scratch array, one launch writes
-every vertex of the new grids (interpolated from the old grid, or a fresh host-drawn value when it
-falls outside the old box). The new-cube -> old-cube maps are computed on the host in float64 and
+every vertex of the new grids (interpolated from the old grid; outside the old box, the old
+border's value plus a fresh host-drawn one). The new-cube -> old-cube maps are computed on the host in float64 and
 positions are mapped in float64 in the kernel, so inside/outside decisions match the reference.
 Fresh values come from `kernels.reference.init.fresh_grid_values` (numpy, seeded per slot), and
 are drawn only for objects whose new box is not contained in the old one.
@@ -67,7 +67,7 @@ def build_resample(spec: ModelSpec, dtype=ti.f32):
                 if u[a] < -tol or u[a] > n - 1 + tol:
                     inside = False
             value = ti.Vector.zero(dtype, channels)
-            if inside:
+            if reinitialise == 0:
                 corner = ti.Vector([0, 0, 0])
                 frac = ti.Vector.zero(dtype, 3)
                 for a in ti.static(range(3)):
@@ -81,9 +81,13 @@ def build_resample(spec: ModelSpec, dtype=ti.f32):
                     j = base + ((corner[2] + dz) * n + corner[1] + dy) * n + corner[0] + dx
                     for ch in ti.static(range(channels)):
                         value[ch] += weight * old[s, ch, j]
-            else:
-                value[0] = fresh[s, 0, i]
-                value[1] = fresh[s, 1, i]
+            if not inside:
+                # Continue the old border (clamped interpolation) plus the seeded fresh draw;
+                # moments restart at zero there. See kernels.reference.resample.
+                value[0] += fresh[s, 0, i]
+                value[1] += fresh[s, 1, i]
+                for ch in ti.static(range(2, channels)):
+                    value[ch] = 0
             if carry_moments == 0:
                 for ch in ti.static(range(2, channels)):
                     value[ch] = 0

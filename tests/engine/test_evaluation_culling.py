@@ -5,7 +5,7 @@ import trimesh
 
 from engine.camera import Intrinsics
 from engine.evaluation.metrics import mesh_metrics
-from engine.evaluation.visibility import SeenOracle
+from engine.evaluation.visibility import NEVER, SeenOracle
 from kernels.reference.culling import seen_vertices as reference_seen_vertices
 from test_evaluation_synthetic import SceneObject, look_at, render
 
@@ -115,3 +115,22 @@ def test_seen_part_metrics_exclude_the_hidden_bottom():
     assert surface["seen"]["cr_1cm_pct"] > surface["whole"]["cr_1cm_pct"] + 5.0
     assert surface["seen"]["comp_cm"] < 0.5 * surface["whole"]["comp_cm"]
     assert surface["seen"]["n_gt_points"] < surface["whole"]["n_gt_points"]
+
+
+def test_first_seen_frame_and_max_frames():
+    frames = frames_from([ABOVE[0], (0.6, 0.0, HALF), ABOVE[0]])  # frame 1 looks at the +x side
+    top = grid_on_face(2, 2 * HALF, 0.002)
+    side = grid_on_face(0, HALF, 0.002)
+    side = side[side[:, 2] < 2 * HALF - 0.025]
+    bottom = grid_on_face(2, 0.0, 0.025)
+    oracle = SeenOracle(frames)
+    first_top, first_side, first_bottom = oracle.first_seen_groups([([top, side, bottom], 0.02)])[0]
+    assert (first_top == 0).all() and (first_side == 1).all() and (first_bottom == NEVER).all()
+    seen = oracle.seen_groups([([top, side, bottom], 0.02)])[0]
+    for first, mask in zip((first_top, first_side, first_bottom), seen):
+        np.testing.assert_array_equal(first != NEVER, mask)
+    limited = SeenOracle(frames, max_frames=1)
+    assert not limited.seen(side, 0.02).any() and limited.frames_used == 1
+    assert (SeenOracle(frames, frame_stride=2).first_seen_groups([([top, side], 0.02)])[0][1] == NEVER).all()
+    with pytest.raises(ValueError, match="max_frames"):
+        SeenOracle(frames, max_frames=0)

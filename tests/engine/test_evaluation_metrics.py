@@ -6,8 +6,8 @@ import pytest
 import trimesh
 
 from engine.evaluation.config import EvaluationConfig, completion_ratio_key, threshold_label
-from engine.evaluation.metrics import (EvaluationError, PreparedGT, mean_metrics, mesh_metrics, sample_surface,
-                                       surface_metrics)
+from engine.evaluation.metrics import (EvaluationError, MeshVisibility, PreparedGT, mean_metrics, mesh_metrics,
+                                       sample_surface, surface_metrics)
 
 RADIUS = 0.1
 
@@ -88,9 +88,33 @@ def test_seen_part_uses_only_seen_gt_for_completion_and_accuracy():
     assert seen["comp_cm"] < 0.01 and seen["cr_5mm_pct"] > 99.0  # the hidden half is not asked for
     assert whole["cr_5mm_pct"] < 53.0
     assert 0.45 < seen["n_gt_points"] / whole["n_gt_points"] < 0.55
-    # a reconstruction of the whole sphere is 'inaccurate' against the seen half only (ESLAM practice)
-    full = mesh_metrics(gt, gt, seen=lambda points: points[:, 2] > 0.0)["surface"]
-    assert full["whole"]["acc_cm"] < 1e-4 and full["seen"]["acc_cm"] > 1.0
+    # the reconstruction is culled like the GT (ESLAM): its unseen lower half does not count on seen parts
+    full = mesh_metrics(gt, gt, seen=lambda points: points[:, 2] > 0.0)
+    for protocol in ("surface", "vertex"):
+        assert full[protocol]["seen"]["acc_cm"] < 1e-4 and full[protocol]["seen"]["cr_5mm_pct"] == 100.0
+    assert 0.45 < full["surface"]["seen"]["n_rec_points"] / full["surface"]["whole"]["n_rec_points"] < 0.55
+
+
+def test_a_surface_hidden_from_every_frame_affects_whole_but_not_seen_accuracy():
+    """A reconstruction with an extra surface where the video never looked (under the object)."""
+    gt = latitude_sphere()
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.01))
+    hallucinated = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=0.005))
+    hallucinated.apply_translation((0.0, 0.0, -0.13))  # 3 cm under the sphere, never seen
+    reconstruction = trimesh.util.concatenate([gt, hallucinated])
+    seen = lambda points: points[:, 2] > -0.05
+    clean = mesh_metrics(gt, gt, seen=seen)
+    extra = mesh_metrics(reconstruction, gt, seen=seen)
+    for protocol in ("surface", "vertex"):
+        assert extra[protocol]["whole"]["acc_cm"] > clean[protocol]["whole"]["acc_cm"] + 0.1, protocol
+        # (the samples differ: their count follows the total area; both are exact up to float32)
+        assert extra[protocol]["seen"]["acc_cm"] == pytest.approx(clean[protocol]["seen"]["acc_cm"], abs=1e-4)
+        assert extra[protocol]["seen"]["comp_cm"] == pytest.approx(clean[protocol]["seen"]["comp_cm"], abs=1e-4)
+    # a seen wrong surface still counts: the same box 1 cm beside the sphere's seen equator
+    seen_extra = hallucinated.copy()
+    seen_extra.apply_translation((0.0, 0.16, 0.13))
+    wrong = mesh_metrics(trimesh.util.concatenate([gt, seen_extra]), gt, seen=seen)
+    assert wrong["surface"]["seen"]["acc_cm"] > clean["surface"]["seen"]["acc_cm"] + 0.1
 
 
 def test_missing_reconstruction_counts_as_incomplete_in_the_mean():
@@ -148,6 +172,7 @@ def test_config_refuses_bad_values():
 
 def test_surface_metrics_whole_only_without_visibility():
     gt = PreparedGT.from_mesh(sphere(), density_per_m2=2e4, max_edge_m=0.02, seed=0, max_points=10 ** 6)
-    result = surface_metrics(sphere(), gt, visibility=None, thresholds_m=(0.01,), density_per_m2=2e4, seed=0,
-                             max_points=10 ** 6)
-    assert set(result) == {"whole"}
+    result = surface_metrics(gt, gt, gt_visibility=None, thresholds_m=(0.01,))
+    assert set(result) == {"whole"} and result["whole"]["cr_1cm_pct"] == 100.0
+    with pytest.raises(EvaluationError, match="reconstruction's visibility"):
+        surface_metrics(gt, gt, gt_visibility=MeshVisibility.everything(gt), thresholds_m=(0.01,))

@@ -45,9 +45,11 @@ def test_perfect_box_and_missing_ball(scene, tmp_path):
     box_result, ball_result = metrics["objects"]["1"], metrics["objects"]["2"]
     assert box_result["surface"]["whole"]["acc_cm"] < 1e-4 and box_result["surface"]["whole"]["comp_cm"] < 1e-4
     assert box_result["surface"]["seen"]["cr_5mm_pct"] == 100.0
-    # the box stands on the table: its bottom is never seen, so the full box is 'inaccurate' on seen parts
-    assert box_result["surface"]["seen"]["acc_cm"] > 0.1
+    # the box stands on the table: its bottom is never seen, and is culled from the GT and the
+    # reconstruction alike, so the exact box is exact on seen parts too
+    assert box_result["surface"]["seen"]["acc_cm"] < 1e-4 and box_result["vertex"]["seen"]["acc_cm"] < 1e-4
     assert 60.0 < box_result["seen_gt_area_pct"] < 95.0
+    assert box_result["seen_rec_area_pct"] == pytest.approx(box_result["seen_gt_area_pct"], abs=2.0)
     assert ball_result["reconstructed"] is False and ball_result["surface"]["whole"]["cr_1cm_pct"] == 0.0
     mean = metrics["object_mean"]["surface"]["whole"]
     assert mean["cr_1cm_pct"] == pytest.approx(50.0) and mean["missing_ids"] == [2]

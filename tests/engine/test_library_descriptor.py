@@ -99,7 +99,8 @@ def test_retrieve_filters_by_category_and_threshold(rendered, tmp_path):
     rng = np.random.default_rng(0)
     library = Library(tmp_path)
     for name, category in (("mug_a", "mug"), ("mug_b", "mug"), ("bowl", "bowl")):
-        stored = descriptor.describe_views([v.rgb for v in rendered[name][1:]], [v.instance == 1 for v in rendered[name][1:]])
+        stored_views = rendered[name][1:]
+        stored = descriptor.describe_views([v.rgb for v in stored_views], [v.instance == 1 for v in stored_views])
         entry = random_entry(rng, name=name, category=category, descriptor=stored)
         entry.descriptor_kind = descriptor.kind
         library.add(entry)
@@ -133,3 +134,17 @@ def test_clip_backend_errors_are_clear(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "open_clip", types.ModuleType("open_clip"))
     with pytest.raises(DescriptorUnavailable, match="w.bin not found"):
         make_descriptor("clip", weights_path=tmp_path / "w.bin")
+
+
+def test_retrieval_study_separates_same_object_from_look_alikes():
+    from engine.library.retrieval_study import StudyConfig, retrieval_study
+
+    objects = [(category, asset.mesh, asset.uv, asset.texture)
+               for category, asset in (("mug", make_asset("mug", np.random.default_rng(3))),
+                                       ("mug", make_asset("mug", np.random.default_rng(5))),
+                                       ("can", make_asset("can", np.random.default_rng(4))))]
+    study = retrieval_study(objects, StudyConfig(entry_views=3, query_views=2, thresholds=(DEFAULT_THRESHOLD,)))
+    assert study["same"]["count"] == 6 and study["other"]["count"] == 4  # the can has no rival
+    assert study["rank1"] == 1.0
+    assert study["same"]["min"] > study["other"]["max"]
+    assert study["thresholds"][DEFAULT_THRESHOLD]["false_accept"] == 0.0

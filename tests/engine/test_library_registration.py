@@ -62,7 +62,7 @@ def pose_error(T_estimate: np.ndarray, T_true: np.ndarray) -> tuple[float, float
 
 def test_registers_the_right_object_accurately_and_deterministically(mug):
     asset, entry = mug
-    view = scene_view(asset, camera(10.0))
+    view = scene_view(asset, camera(30.0))
     result = register(entry, view)
     assert result.success, result.reasons
     translation, rotation = pose_error(result.T_world_object, T_WORLD_OBJECT)
@@ -147,3 +147,34 @@ def test_mesh_entry_cloud_lies_on_the_surface_and_survives_the_store(mug, tmp_pa
     before, after = validate(entry, view, T_WORLD_OBJECT), validate(reloaded, view, T_WORLD_OBJECT)
     assert after.success and (after.fitness, after.in_mask, after.checked_points) == (
         before.fitness, before.in_mask, before.checked_points)
+
+
+def test_cloud_from_depth_views_has_outward_normals(mug):
+    import open3d as o3d
+
+    from engine.library.build import cloud_from_views, render_mesh_views
+
+    asset, entry = mug
+    cloud = cloud_from_views(render_mesh_views(asset.mesh, asset.uv, asset.texture, BUILD), entry.voxel_size)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(asset.mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(asset.mesh.faces.astype(np.uint32)))
+    closest = scene.compute_closest_points(o3d.core.Tensor(cloud.points.astype(np.float32)))
+    assert np.percentile(np.linalg.norm(closest["points"].numpy() - cloud.points, axis=1), 99) < entry.voxel_size
+    mesh_normals = asset.mesh.face_normals[closest["primitive_ids"].numpy()]
+    agreement = np.sum(mesh_normals * cloud.normals, axis=1)
+    assert np.mean(agreement > 0.7) > 0.95, np.mean(agreement > 0.7)
+
+
+def test_object_view_from_frame_and_bad_shapes():
+    from engine.datasets.frame import Frame
+
+    shape = INTRINSICS.shape
+    instance = np.zeros(shape, np.int32)
+    instance[10:20, 30:50] = 4
+    frame = Frame(index=3, rgb=np.zeros(shape + (3,), np.float32), depth=np.ones(shape, np.float32),
+                  instance=instance, semantic=None, T_wc=np.eye(4), intrinsics=INTRINSICS)
+    view = ObjectView.from_frame(frame, 4)
+    assert view.mask.sum() == 200 and len(view.points()) == 200
+    with pytest.raises(ValueError, match="must match"):
+        ObjectView(depth=frame.depth[1:], mask=view.mask, T_wc=np.eye(4), intrinsics=INTRINSICS)

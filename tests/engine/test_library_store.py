@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 
@@ -10,7 +11,7 @@ import pytest
 
 from engine.library import cli
 from engine.library.store import (ARRAYS_FILE, ENTRY_FILE, FORMAT_VERSION, Library, LibraryEntry, LibraryError,
-                                  LibraryWarning, ModelParameters, canonical_json)
+                                  LibraryWarning, canonical_json)
 from kernels.spec import ModelSpec
 from tests.engine.test_library_views import SMALL_SPEC, random_entry
 
@@ -26,7 +27,8 @@ def assert_same_entry(a: LibraryEntry, b: LibraryEntry) -> None:
         x, y = getattr(a.model, field), getattr(b.model, field)
         assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), field
     assert a.model.spec == b.model.spec
-    for field in ("name", "category", "voxel_size", "fpfh_radius", "keyframe_intrinsics", "descriptor_kind", "provenance"):
+    for field in ("name", "category", "voxel_size", "fpfh_radius", "keyframe_intrinsics", "descriptor_kind",
+                  "provenance"):
         assert getattr(a, field) == getattr(b, field), field
 
 
@@ -82,7 +84,7 @@ def test_other_format_version_is_refused(tmp_path):
     metadata["format_version"] = FORMAT_VERSION + 1
     # Re-sign it, so only the version can be the reason for refusal.
     checksums = metadata.pop("checksums")
-    checksums["metadata_sha256"] = __import__("hashlib").sha256(canonical_json(metadata)).hexdigest()
+    checksums["metadata_sha256"] = hashlib.sha256(canonical_json(metadata)).hexdigest()
     metadata["checksums"] = checksums
     meta_path.write_text(json.dumps(metadata))
     with pytest.raises(LibraryError, match=f"format version {FORMAT_VERSION + 1}"):

@@ -100,3 +100,88 @@ def test_resume_refuses_a_different_config(full_run, smoke_scene):
     other = dict(SMALL, seed=1)
     with pytest.raises(RunError, match="differs"):
         reconstruct(smoke_scene / "seq0", out, config=load_config(other), frames=FRAMES, resume=True, progress=False)
+
+
+def _trained_mapper(smoke_scene, frames=12, **overrides):
+    from engine.backend import select
+    from engine.mapper import Mapper
+
+    config = load_config(SMALL, **overrides)
+    backend = select(config.backend)
+    sequence = open_sequence(smoke_scene / "seq0")
+    mapper = Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
+                    warp_device=backend.warp_device)
+    reports = [mapper.step(sequence[i]) for i in range(frames)]
+    return mapper, sequence, reports
+
+
+def _render_depth(mapper, record, frame):
+    from kernels.taichi.neural_field import render_image
+
+    group = mapper.objects_group
+    models = group.models
+    K = frame.intrinsics
+    _, depth, mask = render_image(group.kernels, models.grid_shape, models.grid_color, models.mlp_geometry,
+                                  models.mlp_color, models.world_to_cube, record.slot, frame.T_wc,
+                                  K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+    return np.asarray(depth), np.asarray(mask)
+
+
+@pytest.mark.parametrize("reinitialise", [False, True])
+def test_box_growth_resamples_grids_and_keeps_the_rendered_depth(smoke_scene, reinitialise):
+    # 12 frames x 12 steps: enough for the mug to converge, so its box border is empty space.
+    mapper, sequence, reports = _trained_mapper(smoke_scene, objects={"reinitialise_on_growth": reinitialise},
+                                                optim=dict(SMALL["optim"], steps_per_frame=12))
+    assert any(report.grew for report in reports), "boxes grow while the camera discovers the objects"
+    assert any(record.growths > 0 for record in mapper.records.values())
+    record = mapper.records[2]  # the mug
+    frame = sequence[len(reports) - 1]
+    on_object = (frame.instance == record.instance_id) & (frame.depth > 0)
+    assert on_object.sum() > 50, "the mug is in view"
+    depth_before, mask_before = _render_depth(mapper, record, frame)
+    error_before = np.median(np.abs(depth_before[on_object] - frame.depth[on_object]))
+    assert error_before < 0.01, "the trained mug renders at its measured depth"
+    extent = record.upper - record.lower
+    mapper._grow(mapper.objects_group, record, record.lower - 0.3 * extent, record.upper + 0.3 * extent)
+    depth_after, mask_after = _render_depth(mapper, record, frame)
+    error_after = np.median(np.abs(depth_after[on_object] - frame.depth[on_object]))
+    silhouette_kept = np.mean(mask_after[on_object] > 0.5)
+    if reinitialise:
+        # Fresh grids forget the surface: the mug no longer renders where it was measured.
+        assert error_after > 0.02 or silhouette_kept < 0.5, (error_after, silhouette_kept)
+    else:
+        # Interpolated grids describe the same field in the bigger box: the mug stays in place.
+        assert silhouette_kept > 0.95 and error_after < error_before + 0.005, (error_before, error_after)
+
+
+def test_small_objects_are_skipped_with_a_log_line(smoke_scene, tmp_path):
+    import shutil
+
+    import imageio.v3 as iio
+
+    sequence_dir = tmp_path / "seq0"
+    shutil.copytree(smoke_scene / "seq0", sequence_dir)
+    shutil.copytree(smoke_scene / "meshes", tmp_path / "meshes")
+    instance_dir = sequence_dir / "semantic_instance"
+    for path in sorted(instance_dir.glob("*.png")):
+        instance = iio.imread(path)
+        rows, cols = np.nonzero(instance == 3)
+        instance[rows[60:], cols[60:]] = 0  # keep at most 60 pixels of the bowl
+        iio.imwrite(path, instance)
+    lines = []
+    config = load_config(SMALL, optim={"steps_per_frame": 1}, background={"enabled": False})
+    reconstruct(sequence_dir, tmp_path / "run", config=config, frames=4, progress=False, log=lines.append)
+    assert any("instance 3 skipped" in line for line in lines), lines
+    assert sum("instance 3 skipped" in line for line in lines) == 1, "logged once, not every frame"
+    assert not (tmp_path / "run" / "meshes" / "obj_3.ply").exists()
+
+
+def test_reader_errors_surface_unchanged(smoke_scene, tmp_path):
+    import shutil
+
+    sequence_dir = tmp_path / "seq0"
+    shutil.copytree(smoke_scene / "seq0", sequence_dir)
+    (sequence_dir / "depth" / "depth_2.png").write_bytes(b"not a png")
+    config = load_config(SMALL, optim={"steps_per_frame": 1}, background={"enabled": False})
+    with pytest.raises(DatasetError, match="depth_2.png"):
+        reconstruct(sequence_dir, tmp_path / "run", config=config, frames=4, progress=False)

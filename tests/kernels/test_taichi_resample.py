@@ -4,7 +4,7 @@ import pytest
 import taichi as ti
 
 from kernels.reference.init import GRID_INIT_BOUND, fresh_grid_values
-from kernels.reference.resample import (GRID_CHANNELS, MOMENT_CHANNELS, encode_grid, level_vertex_indices,
+from kernels.reference.resample import (interpolate_level_at_indices, GRID_CHANNELS, MOMENT_CHANNELS, encode_grid, level_vertex_indices,
                                         resample_level, resample_object, trilinear_sample_level)
 from kernels.spec import ModelSpec
 from kernels.taichi import runtime
@@ -125,27 +125,34 @@ def test_rotated_scaled_boxes_match_reference_in_one_batch(dtype, tolerance):
 
 
 @pytest.mark.parametrize("dtype", [ti.f32, ti.f64])
-def test_outside_vertices_get_seeded_fresh_values(dtype):
+def test_outside_vertices_continue_the_old_border_plus_seeded_values(dtype):
     old = box_transform([0, 0, 0], [1, 1, 1])
     new = box_transform([-0.5, 0, 0], [1, 1.5, 1], rotation_about([0, 0, 1], 0.2))
     runs = []
     for seed in (4, 4, 5):
         models = random_models(dtype, 2, seed=0)
         models.set_transforms([0, 1], np.stack([old, old]))
+        before = models.get_object(1)
         resample_grids(models, [1], new[None], seed=seed)
         runs.append(models.get_object(1))
     n, start = SPEC.resolutions[0], SPEC.level_offsets[0]
     linear = old[:, :3] @ np.linalg.inv(new[:, :3])
-    _, inside = resample_level(np.zeros(n**3), n, linear, old[:, 3] - linear @ new[:, 3], None)
+    offset = old[:, 3] - linear @ new[:, 3]
+    _, inside = resample_level(np.zeros(n**3), n, linear, offset, None)
     assert 0.2 < (~inside).mean() < 0.8
-    fresh = fresh_grid_values(SPEC, 4, 1).astype(runs[0]["grid_shape"].dtype)
+    fresh = fresh_grid_values(SPEC, 4, 1)
+    tolerance = 1e-5 if dtype == ti.f32 else 1e-12
     for row, name in enumerate(GRID_CHANNELS):
         level = runs[0][name][start:start + n**3]
-        np.testing.assert_array_equal(level[~inside], fresh[row, start:start + n**3][~inside])
+        border, _ = resample_level(before[name][start:start + n**3], n, linear, offset, None)
+        # outside: the old grid at the nearest old-cube point, plus the seeded fresh draw
+        u = level_vertex_indices(n) @ linear.T + (n - 1) * offset
+        clamped_old = interpolate_level_at_indices(before[name][start:start + n**3], n, u)
+        want = clamped_old[~inside] + fresh[row, start:start + n**3][~inside]
+        np.testing.assert_allclose(level[~inside], want, rtol=tolerance, atol=tolerance)
         np.testing.assert_array_equal(runs[0][name], runs[1][name])
         assert not np.array_equal(runs[0][name], runs[2][name])
-        assert np.abs(level[~inside]).max() <= GRID_INIT_BOUND
-        assert np.all(level[inside] >= 0.1 - 1e-6)  # interpolated from the O(1) old grid
+        np.testing.assert_allclose(level[inside], border[inside], rtol=tolerance, atol=tolerance)
     for name in MOMENT_CHANNELS:
         assert not runs[0][name][start:start + n**3][~inside].any()
 

@@ -1,0 +1,198 @@
+"""`tools/benchmark.py quality`: reconstruction quality of ours and the object TSDF baseline.
+
+For each scene preset (default tabletop and room): generate the sequence with the MuJoCo scene
+generator, or reuse it when `<data>/<preset>_<W>x<H>_<N>f_seed<S>/seq0/scene.json` exists; run
+ours and TSDF on it; evaluate both (`engine.evaluation.run.evaluate_run`, surface protocol, object
+level); print one table with both methods side by side and save it as JSON and Markdown:
+
+    <out>/quality.json, <out>/quality.md
+    <out>/<scene>/<method>/                the run folders (meshes, timings.json, ...)
+    <out>/<scene>/<method>/eval/           metrics.json, metrics.md, per_object.png
+
+Defaults (60 frames at 320x240, `--preset fast`) keep a 2-core CPU run of both scenes within tens
+of minutes; `--preset paper --backend gpu` with more frames and 640x480 is the real benchmark.
+This module imports the scene generator (MuJoCo) only when a scene has to be generated.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+METHODS = ("ours", "tsdf")
+PARTS = ("seen", "whole")
+
+
+def scene_folder(data_dir: Path, preset: str, width: int, height: int, frames: int, seed: int) -> Path:
+    return Path(data_dir) / f"{preset}_{width}x{height}_{frames}f_seed{seed}"
+
+
+def ensure_scene(preset: str, data_dir: str | Path, *, frames: int, width: int, height: int, seed: int,
+                 log=print) -> Path:
+    """The sequence folder of `preset` at these settings, generated unless already present."""
+    folder = scene_folder(Path(data_dir), preset, width, height, frames, seed)
+    sequence = folder / "seq0"
+    if (sequence / "scene.json").is_file():
+        log(f"reusing {sequence}")
+        return sequence
+    import os
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from scenes.generator import generate_scene
+
+    log(f"generating {preset}: {frames} frames at {width}x{height}, seed {seed} -> {folder}")
+    generate_scene(preset, folder, frames=frames, seed=seed, width=width, height=height, progress=False)
+    return sequence
+
+
+def mapper_config(preset: str, config_path: str | None, backend: str, seed: int):
+    from engine.config import load_config
+    return load_config(config_path, preset=None if preset == "paper" else preset, backend=backend, seed=seed)
+
+
+def summary_row(metrics: dict, timings: dict, thresholds_m) -> dict:
+    """The table's numbers of one run: object means (surface protocol) on seen and whole parts."""
+    from engine.evaluation.config import completion_ratio_key, threshold_label
+
+    row = {}
+    for part in PARTS:
+        mean = metrics["object_mean"]["surface"][part]
+        row[f"{part}_acc_cm"] = mean["acc_cm"]
+        row[f"{part}_comp_cm"] = mean["comp_cm"]
+        for threshold in thresholds_m:
+            row[f"{part}_cr_{threshold_label(threshold)}_pct"] = mean[completion_ratio_key(threshold)]
+    whole = metrics["object_mean"]["surface"]["whole"]
+    row["n_objects"], row["n_reconstructed"] = whole["n_objects"], whole["n_reconstructed"]
+    row["ms_per_frame"] = timings["mean"].get("total_ms")
+    return row
+
+
+def columns(thresholds_m) -> list[tuple[str, str]]:
+    """(key, header) of the table's metric columns."""
+    from engine.evaluation.config import threshold_label
+
+    result = []
+    for part in PARTS:
+        result += [(f"{part}_acc_cm", f"{part} Acc cm"), (f"{part}_comp_cm", f"{part} Comp cm")]
+        result += [(f"{part}_cr_{threshold_label(t)}_pct", f"{part} CR {threshold_label(t)} %") for t in thresholds_m]
+    return result + [("ms_per_frame", "ms/frame"), ("n_reconstructed", "objects rec./GT")]
+
+
+def markdown_table(result: dict) -> str:
+    thresholds = result["evaluation"]["thresholds_m"]
+    cols = columns(thresholds)
+    lines = ["| scene | method | " + " | ".join(header for _, header in cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for scene, methods in result["scenes"].items():
+        for method, row in methods.items():
+            cells = []
+            for key, _ in cols:
+                value = row.get(key)
+                if key == "n_reconstructed":
+                    cells.append(f"{row['n_reconstructed']}/{row['n_objects']}")
+                elif value is None:
+                    cells.append("—")
+                elif key == "ms_per_frame":
+                    cells.append(f"{value:.0f}")
+                elif "_cr_" in key:
+                    cells.append(f"{value:.1f}")
+                else:
+                    cells.append(f"{value:.2f}")
+            lines.append(f"| {scene} | {method} | " + " | ".join(cells) + " |")
+    settings = result["settings"]
+    lines += ["", f"Object-level means, surface protocol (seen: GT and reconstruction culled with the input "
+                  f"frames, tau {100 * result['evaluation']['tau_object_m']:g} cm). {settings['frames']} frames at "
+                  f"{settings['width']}x{settings['height']}, mapper preset {settings['preset']}"
+                  f"{', config ' + settings['config'] if settings['config'] else ''}, backend {settings['backend']}, "
+                  f"seed {settings['seed']}. ms/frame: mean wall time per frame of the run (ours: data + warp + "
+                  f"optimisation; TSDF: data + fusion), final meshing excluded."]
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tools/benchmark.py quality", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", default="tabletop,room",
+                        help="comma-separated scene presets (smoke, tabletop, room; default %(default)s)")
+    parser.add_argument("--frames", type=int, default=60, help="frames per sequence, count (default %(default)d)")
+    parser.add_argument("--width", type=int, default=320, help="image width, pixels (default %(default)d)")
+    parser.add_argument("--height", type=int, default=240, help="image height, pixels (default %(default)d)")
+    parser.add_argument("--data", type=Path, default=Path("data/benchmarks"),
+                        help="folder holding (or receiving) the generated scenes (default %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("runs/quality"),
+                        help="output folder for runs, evaluations and the table (default %(default)s)")
+    parser.add_argument("--preset", choices=("fast", "paper"), default="fast",
+                        help="mapper settings: fast (reduced rays/steps, 10 mm meshes; CPU) or paper "
+                             "(default %(default)s)")
+    parser.add_argument("--config", default=None, help="JSON file of MapperConfig overrides (applied over --preset)")
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods (default %(default)s)")
+    parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu",
+                        help="cpu: Taichi x64 + Warp cpu; gpu: CUDA (error without it) (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of scene generation and mapping (default %(default)d)")
+    parser.add_argument("--density", type=float, default=10.0,
+                        help="evaluation samples per cm^2 on object meshes (default %(default)g)")
+    parser.add_argument("--frame-stride", type=int, default=1,
+                        help="seen-part culling with every n-th frame, frames (default %(default)d)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from engine.atomic_io import write_json, write_text
+    from engine.config import ConfigError
+    from engine.datasets import DatasetError
+    from engine.evaluation.config import EvaluationConfig
+    from engine.evaluation.metrics import EvaluationError
+    from engine.evaluation.report import write_outputs
+    from engine.evaluation.run import evaluate_run
+    from engine.run import RunError, reconstruct
+    from kernels.warp.runtime import BackendUnavailable
+
+    args = build_parser().parse_args(argv)
+    scenes = [name.strip() for name in args.scenes.split(",") if name.strip()]
+    methods = [name.strip() for name in args.methods.split(",") if name.strip()]
+    unknown = sorted(set(methods) - set(METHODS))
+    if not scenes or unknown or not methods:
+        print(f"error: --scenes must name presets and --methods a subset of {METHODS} (got {args.methods!r})",
+              file=sys.stderr)
+        return 2
+    log = lambda message: print(message, file=sys.stderr)
+    try:
+        config = mapper_config(args.preset, args.config, args.backend, args.seed)
+        evaluation = EvaluationConfig(object_density_per_m2=args.density * 1e4, frame_stride=args.frame_stride,
+                                      backend=args.backend, evaluate_scene=False, seed=args.seed)
+        result = {"settings": {"scenes": scenes, "methods": methods, "frames": args.frames, "width": args.width,
+                               "height": args.height, "preset": args.preset, "config": args.config,
+                               "backend": args.backend, "seed": args.seed},
+                  "evaluation": {"thresholds_m": list(evaluation.thresholds_m), "protocol": "surface",
+                                 "object_density_per_m2": evaluation.object_density_per_m2,
+                                 "tau_object_m": evaluation.tau_object_m, "frame_stride": evaluation.frame_stride},
+                  "scenes": {}, "runs": {}}
+        for scene in scenes:
+            sequence = ensure_scene(scene, args.data, frames=args.frames, width=args.width, height=args.height,
+                                    seed=args.seed, log=log)
+            result["scenes"][scene], result["runs"][scene] = {}, {}
+            for method in methods:
+                run_dir = args.out / scene / method
+                log(f"{scene}: reconstructing with {method} -> {run_dir}")
+                started = time.perf_counter()
+                run = reconstruct(sequence, run_dir, config=config, method=method, frames=args.frames,
+                                  progress=False, log=log)
+                run_s = time.perf_counter() - started
+                log(f"{scene}: evaluating {method}")
+                metrics = evaluate_run(run_dir, sequence, evaluation)
+                write_outputs(metrics, run_dir / "eval")
+                result["scenes"][scene][method] = summary_row(metrics, run.timings, evaluation.thresholds_m)
+                result["runs"][scene][method] = {"run": str(run_dir), "metrics": str(run_dir / "eval" / "metrics.json"),
+                                                 "run_s": run_s, "evaluation_s": metrics["evaluation_time_s"],
+                                                 "timings_mean_ms": run.timings["mean"]}
+    except (ConfigError, DatasetError, RunError, EvaluationError, BackendUnavailable, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    table = markdown_table(result)
+    write_json(args.out / "quality.json", result)
+    write_text(args.out / "quality.md", table)
+    print(table)
+    log(f"wrote {args.out / 'quality.json'} and {args.out / 'quality.md'}")
+    return 0
