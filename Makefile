@@ -11,8 +11,9 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
 DEMO_PRESET ?= tabletop
-DEMO_FRAMES ?= 120
+DEMO_FRAMES ?= 80
 DEMO_DATA   ?= data/$(DEMO_PRESET)
+DEMO_RUN    ?= runs/$(DEMO_PRESET)
 
 .PHONY: setup system-packages demo test
 setup: system-packages $(VENV)/.installed
@@ -32,7 +33,9 @@ $(VENV)/.installed: setup.py
 
 demo: setup
 	$(PY) tools/generate_scene.py --preset $(DEMO_PRESET) --frames $(DEMO_FRAMES) --out $(DEMO_DATA) --seed 0
-	@echo "scene written to $(DEMO_DATA)"
+	$(PY) tools/reconstruct.py $(DEMO_DATA)/seq0 --out $(DEMO_RUN) --backend cpu --preset fast --seed 0
+	$(PY) tools/evaluate.py $(DEMO_RUN) --gt $(DEMO_DATA)
+	@echo "scene: $(DEMO_DATA)   reconstruction and evaluation: $(DEMO_RUN)"
 
 test: setup
 	$(PY) -m pytest -q tests

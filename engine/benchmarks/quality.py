@@ -12,6 +12,9 @@ level); print one table with both methods side by side and save it as JSON and M
 Defaults (60 frames at 320x240, `--preset fast`) keep a 2-core CPU run of both scenes within tens
 of minutes; `--preset paper --backend gpu` with more frames and 640x480 is the real benchmark.
 This module imports the scene generator (MuJoCo) only when a scene has to be generated.
+
+`tools/benchmark.py quality --ablation-growth [...]` runs the grid-interpolation ablation instead
+(`engine.benchmarks.growth_ablation`, its own flags).
 """
 from __future__ import annotations
 
@@ -135,10 +138,18 @@ def build_parser() -> argparse.ArgumentParser:
                         help="evaluation samples per cm^2 on object meshes (default %(default)g)")
     parser.add_argument("--frame-stride", type=int, default=1,
                         help="seen-part culling with every n-th frame, frames (default %(default)d)")
+    parser.add_argument("--ablation-growth", action="store_true",
+                        help="run the grid-interpolation ablation instead (see its --help)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--ablation-growth" in argv:
+        # tools/benchmark.py dispatches on fixed names; the ablation rides on this one.
+        from engine.benchmarks.growth_ablation import main as ablation_main
+        argv.remove("--ablation-growth")
+        return ablation_main(argv)
     from engine.atomic_io import write_json, write_text
     from engine.config import ConfigError
     from engine.datasets import DatasetError

@@ -178,3 +178,37 @@ def test_object_view_from_frame_and_bad_shapes():
     assert view.mask.sum() == 200 and len(view.points()) == 200
     with pytest.raises(ValueError, match="must match"):
         ObjectView(depth=frame.depth[1:], mask=view.mask, T_wc=np.eye(4), intrinsics=INTRINSICS)
+
+
+def test_registers_generator_objects_in_a_rendered_scene(smoke_scene):
+    """End to end on MuJoCo frames: canonical GT mesh -> entry, registered to the view with the
+    largest mask; placed points must lie on the world GT mesh (symmetric objects may turn freely)."""
+    import json
+
+    import open3d as o3d
+
+    from engine.datasets.layouts import open_sequence
+
+    sequence_dir = smoke_scene / "seq0"
+    sequence = open_sequence(sequence_dir)
+    manifest = json.loads((sequence_dir / "scene.json").read_text())
+    frames = [sequence[i] for i in range(0, len(sequence), 8)]
+    for obj in manifest["objects"]:
+        if obj["category"] not in ("mug", "bowl"):
+            continue
+        canonical = trimesh.load(sequence_dir / obj["canonical_mesh"], process=False)
+        world = trimesh.load(sequence_dir / obj["mesh"], process=False)
+        model = random_entry(np.random.default_rng(0)).model
+        entry = mesh_entry(obj["name"], obj["category"], canonical, None, None, model, obj["canonical_mesh"],
+                           MeshEntryConfig(views=2, surface_samples=20_000))
+        frame = max(frames, key=lambda f: int((f.instance == obj["instance_id"]).sum()))
+        view = ObjectView.from_frame(frame, obj["instance_id"])
+        assert validate(entry, view, np.array(obj["T_world_object"])).success
+        result = register(entry, view)
+        assert result.success, (obj["name"], result.reasons)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(world.vertices.astype(np.float32)),
+                            o3d.core.Tensor(world.faces.astype(np.uint32)))
+        placed = entry.points @ result.T_world_object[:3, :3].T + result.T_world_object[:3, 3]
+        distance = scene.compute_distance(o3d.core.Tensor(placed.astype(np.float32))).numpy()
+        assert np.median(distance) < 0.002 and np.percentile(distance, 90) < 0.006, (obj["name"], distance)
