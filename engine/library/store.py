@@ -2,9 +2,9 @@
 
 Layout of a library root::
 
-    <root>/<name>/entry.json     metadata (format tag and version, category, model spec, voxel size,
-                                 keyframe intrinsics, descriptor kind, provenance, array manifest,
-                                 checksums)
+    <root>/<name>/entry.json     metadata (format tag and version, name, category, model spec, voxel
+                                 size, FPFH radius, keyframe intrinsics, descriptor kind, provenance,
+                                 array manifest, checksums)
     <root>/<name>/arrays.npz     every array (model parameters, box, cloud, normals, FPFH,
                                  keyframe poses, descriptor), written with allow_pickle off
 

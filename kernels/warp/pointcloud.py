@@ -605,22 +605,22 @@ class ObjectClouds:
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Every device and host array plus counters, so a resumed run integrates identically."""
-        state = {f"device/{name}": getattr(self, name).numpy() for name in (*_TABLE_FIELDS, *_SLOT_FIELDS)}
-        state.update({f"host/{name}": np.array(getattr(self, name)) for name in self._HOST_STATE})
-        state["host/_instance_ids"] = np.array(self._instance_ids, np.int64)
-        state["host/counters"] = np.array([self._slot_capacity, self._frame, self._epoch, self.table_size], np.int64)
+        state = {f"device_{name}": getattr(self, name).numpy() for name in (*_TABLE_FIELDS, *_SLOT_FIELDS)}
+        state.update({f"host_{name}": np.array(getattr(self, name)) for name in self._HOST_STATE})
+        state["host__instance_ids"] = np.array(self._instance_ids, np.int64)
+        state["host_counters"] = np.array([self._slot_capacity, self._frame, self._epoch, self.table_size], np.int64)
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        capacity, frame, epoch, table_size = (int(v) for v in state["host/counters"])
+        capacity, frame, epoch, table_size = (int(v) for v in state["host_counters"])
         if table_size != self.table_size:
             raise ValueError(f"checkpoint cloud table size {table_size} != {self.table_size}: "
                              f"the run's max_voxels setting changed")
         for name, dtype in {**_TABLE_FIELDS, **_SLOT_FIELDS}.items():
-            setattr(self, name, wp.array(state[f"device/{name}"], dtype=dtype, device=self.device))
+            setattr(self, name, wp.array(state[f"device_{name}"], dtype=dtype, device=self.device))
         for name in self._HOST_STATE:
-            setattr(self, name, np.array(state[f"host/{name}"]))
-        self._instance_ids = [int(i) for i in state["host/_instance_ids"]]
+            setattr(self, name, np.array(state[f"host_{name}"]))
+        self._instance_ids = [int(i) for i in state["host__instance_ids"]]
         self.slot_of_id = wp.array(self._slot_of_id_host, dtype=wp.int32, device=self.device)
         self._slot_capacity, self._frame, self._epoch = capacity, frame, epoch
         self._scratch = None

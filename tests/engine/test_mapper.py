@@ -20,6 +20,7 @@ SMALL = {
     "checkpoint": {"every_n_frames": 10},
 }
 FRAMES = 30
+SMALL_SPEC_RESOLUTIONS = load_config(SMALL).model.spec(14).resolutions
 
 
 @pytest.fixture(scope="module")
@@ -39,12 +40,18 @@ def test_every_object_gets_an_accurate_mesh(full_run, smoke_scene):
         assert (out / "meshes" / f"obj_{info.instance_id}.ply").exists(), f"no mesh for object {info.instance_id}"
     assert (out / "scene.ply").exists()
     metrics = evaluate_run(out, smoke_scene, EvaluationConfig(frame_stride=3, evaluate_scene=False))
-    for instance_id, row in metrics["objects"].items():
-        seen = row["surface"]["seen"]
-        # 30 frames at 320x240 with ~100 steps per object: surfaces within a few voxels of the
-        # 5 mm lattice. A wrong pose/transform convention puts them centimetres off.
-        assert seen["acc_cm"] < 1.5, (instance_id, seen)
-        assert seen["cr_5cm_pct"] > 80.0, (instance_id, seen)
+    finest = max(SMALL_SPEC_RESOLUTIONS) - 1
+    for info in sequence.objects:
+        seen = metrics["objects"][str(info.instance_id)]["surface"]["seen"]
+        # A model cannot place a surface more finely than about one cell of its finest grid
+        # level: the grid spans the object's box (longest side + 10 % margin). Bound: 1.5 cells,
+        # at least 1 cm. Small objects (mug, bowl: cells of ~4 mm) must be within 1 cm; the
+        # table (cells of ~2.6 cm) within ~4 cm. A pose or transform convention error is off by
+        # far more, and leaves completion near zero.
+        extent = trimesh.load(info.mesh, force="mesh").extents.max()
+        bound_cm = max(1.0, 1.5 * 100 * 1.1 * extent / finest)
+        assert seen["acc_cm"] < bound_cm, (info.instance_id, bound_cm, seen)
+        assert seen["cr_5cm_pct"] > 80.0, (info.instance_id, seen)
 
 
 def test_run_folder_contents(full_run):
@@ -185,3 +192,21 @@ def test_reader_errors_surface_unchanged(smoke_scene, tmp_path):
     config = load_config(SMALL, optim={"steps_per_frame": 1}, background={"enabled": False})
     with pytest.raises(DatasetError, match="depth_2.png"):
         reconstruct(sequence_dir, tmp_path / "run", config=config, frames=4, progress=False)
+
+
+def test_converged_out_of_view_objects_pause_and_resume(smoke_scene):
+    from engine.mapper import Mapper
+    from engine.objects import ObjectRecord
+
+    config = load_config(SMALL, objects={"pause_converged": True, "pause_patience_frames": 3})
+    mapper = Mapper.__new__(Mapper)  # only the pause bookkeeping is exercised
+    mapper.config = config
+    steady = ObjectRecord(1, 0, 0, np.zeros(3), np.ones(3), last_seen_frame=0)
+    moving = ObjectRecord(2, 1, 0, np.zeros(3), np.ones(3), last_seen_frame=0)
+    mapper.records = {1: steady, 2: moving}
+    for frame in range(1, 5):
+        mapper._update_pauses(frame, visible=[], losses={1: (0, 0, 0, 1.0), 2: (0, 0, 0, float(frame))})
+    assert steady.paused and not moving.paused
+    assert [r.instance_id for r in mapper._active_records()] == [2]
+    mapper._update_pauses(5, visible=[1], losses={})
+    assert not steady.paused, "an object seen again resumes"
