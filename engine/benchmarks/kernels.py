@@ -7,6 +7,7 @@ x2 FLOP per MAC); the floor is that FLOP count at FP32_FLOOR_FLOPS (an H100's ~6
 non-tensor fp32, DESIGN §5).
 """
 import argparse
+import os
 import time
 
 import numpy as np
@@ -95,4 +96,6 @@ def main(argv) -> int:
     print(f"samples/s: {samples / median / 1e6:.3f} M")
     print(f"fp32 floor at {FP32_FLOOR_FLOPS / 1e12:.0f} TFLOP/s: {floor * 1e3:.3f} ms per step; "
           f"ratio to floor: {median / floor:.1f}x")
+    if os.environ.get("PRIORMAP_TAICHI_PROFILE") == "1":
+        ti.profiler.print_kernel_profiler_info("count")
     return 0

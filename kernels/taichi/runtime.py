@@ -1,6 +1,8 @@
 """One Taichi runtime per process, initialised once with fixed options so the offline cache stays valid."""
 from __future__ import annotations
 
+import os
+
 import taichi as ti
 
 _initialised_backend: str | None = None
@@ -26,6 +28,9 @@ def init(backend: str = "cpu") -> str:
         return backend
     arch = ti.x64 if backend == "cpu" else ti.cuda
     options = dict(offline_cache=True, default_fp=ti.f32, default_ip=ti.i32, log_level=ti.WARN)
+    if os.environ.get("PRIORMAP_TAICHI_PROFILE") == "1":
+        # Per-offloaded-task timings for `ti.profiler.print_kernel_profiler_info()` (CUDA and x64).
+        options["kernel_profiler"] = True
     if backend == "gpu":
         options["device_memory_fraction"] = 0.5
     ti.init(arch=arch, **options)
