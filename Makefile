@@ -11,7 +11,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
 DEMO_PRESET ?= tabletop
-DEMO_FRAMES ?= 80
+DEMO_FRAMES ?= 60
 DEMO_DATA   ?= data/$(DEMO_PRESET)
 DEMO_RUN    ?= runs/$(DEMO_PRESET)
 

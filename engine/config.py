@@ -166,6 +166,10 @@ class MeshingConfig:
     """Also extract meshes every n frames during the run (0 = only at the end)."""
     max_lattice_side: int = 256
     """Cap on lattice vertices per side per object (coarser spacing for big objects)."""
+    background_voxel_size_m: float = 0.02
+    """Lattice spacing of the background (room-sized) mesh, metres."""
+    background_max_lattice_side: int = 128
+    """Cap on background lattice vertices per side (128^3 = 2 M occupancy queries)."""
 
 
 @dataclasses.dataclass

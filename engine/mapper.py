@@ -21,7 +21,7 @@ import taichi as ti
 from engine.config import MapperConfig
 from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
 from engine.meshing import extract_mesh
-from engine.objects import ObjectRecord, cube_transform
+from engine.objects import ObjectRecord
 from engine.preprocess import clean_frame
 from kernels.reference.losses import LossConfig as KernelLossConfig
 from kernels.reference.pointcloud import ObjectCloudConfig
@@ -110,56 +110,56 @@ class Mapper:
                                  eps=optim.eps)
 
     # ------------------------------------------------------------------ lifecycle
-    def _object_seed(self, instance_id: int, salt: int = 0) -> int:
-        return int(np.random.SeedSequence([self.config.seed, instance_id, salt]).generate_state(1)[0])
+    def _frame_seed(self, frame_index: int, salt: int = 0) -> int:
+        """Seed of the random draws made at one frame (initial models, fresh grid vertices)."""
+        return int(np.random.SeedSequence([self.config.seed, frame_index, salt]).generate_state(1)[0])
 
-    def _create(self, instance_id: int, lower, upper, frame_index: int) -> ObjectRecord:
-        group = self.objects_group
-        slot = len(self.records)
-        if slot >= group.models.capacity:
-            group.models.grow(slot + 1)
-        record = ObjectRecord(instance_id=instance_id, slot=slot, created_frame=frame_index,
-                              lower=np.asarray(lower, np.float64), upper=np.asarray(upper, np.float64))
-        group.models.initialise([slot], seed=self._object_seed(instance_id))
-        group.models.set_transform(slot, record.world_to_cube())
-        self.records[instance_id] = record
-        return record
-
-    def _grow(self, group: ModelGroup, record: ObjectRecord, lower, upper) -> None:
-        record.lower = np.asarray(lower, np.float64)
-        record.upper = np.asarray(upper, np.float64)
-        record.growths += 1
-        resample_grids(group.models, [record.slot], record.world_to_cube()[None],
-                       seed=self._object_seed(record.instance_id, record.growths),
-                       reinitialise=self.config.objects.reinitialise_on_growth)
+    def _grow(self, group: ModelGroup, records: list, boxes: list, frame_index: int) -> None:
+        """Move `records` to new (lower, upper) boxes and resample their grids, in one batch."""
+        for record, (lower, upper) in zip(records, boxes):
+            record.lower = np.asarray(lower, np.float64)
+            record.upper = np.asarray(upper, np.float64)
+            record.growths += 1
+        if records:
+            resample_grids(group.models, [record.slot for record in records],
+                           np.stack([record.world_to_cube() for record in records]),
+                           seed=self._frame_seed(frame_index, salt=1),
+                           reinitialise=self.config.objects.reinitialise_on_growth)
 
     def _update_boxes(self, clouds: ObjectClouds, ids, group: ModelGroup, frame_index: int, background: bool):
-        created, grew = [], []
+        """Create objects that got their first box and resample those whose box grew (batched)."""
+        created, grown, grown_boxes = [], [], []
         if len(ids) == 0:
-            return created, grew
+            return [], []
         boxes = clouds.boxes()
         row_of = {int(i): row for row, i in enumerate(boxes.instance_ids)}
         for instance_id in ids:
             row = row_of[int(instance_id)]
             if not boxes.has_box[row]:
                 continue
-            lower, upper = boxes.lower[row], boxes.upper[row]
+            lower, upper = boxes.lower[row].copy(), boxes.upper[row].copy()
+            instance_id = BACKGROUND_ID if background else int(instance_id)
+            existing = self.background_record if background else self.records.get(instance_id)
+            if existing is not None:
+                grown.append(existing)
+                grown_boxes.append((lower, upper))
+                continue
+            slot = 0 if background else len(self.records)
+            record = ObjectRecord(instance_id=instance_id, slot=slot, created_frame=frame_index, lower=lower,
+                                  upper=upper)
             if background:
-                if self.background_record is None:
-                    self.background_record = ObjectRecord(BACKGROUND_ID, 0, frame_index, lower.copy(), upper.copy())
-                    group.models.initialise([0], seed=self._object_seed(BACKGROUND_ID))
-                    group.models.set_transform(0, self.background_record.world_to_cube())
-                    created.append(BACKGROUND_ID)
-                else:
-                    self._grow(group, self.background_record, lower, upper)
-                    grew.append(BACKGROUND_ID)
-            elif int(instance_id) not in self.records:
-                self._create(int(instance_id), lower, upper, frame_index)
-                created.append(int(instance_id))
+                self.background_record = record
             else:
-                self._grow(group, self.records[int(instance_id)], lower, upper)
-                grew.append(int(instance_id))
-        return created, grew
+                self.records[instance_id] = record
+            created.append(record)
+        if created:
+            slots = [record.slot for record in created]
+            if max(slots) >= group.models.capacity:
+                group.models.grow(max(slots) + 1)
+            group.models.initialise(slots, seed=self._frame_seed(frame_index))
+            group.models.set_transforms(slots, np.stack([record.world_to_cube() for record in created]))
+        self._grow(group, grown, grown_boxes, frame_index)
+        return [record.instance_id for record in created], [record.instance_id for record in grown]
 
     # ------------------------------------------------------------------ one frame
     def step(self, frame) -> StepReport:
@@ -185,7 +185,7 @@ class Mapper:
                                                      self.background_group, frame_index, True)
             created += bg_created
             grew += bg_grew
-            if self.background_record is not None and BACKGROUND_ID in np.unique(instance):
+            if self.background_record is not None and background_mask.any():
                 background_ids = [BACKGROUND_ID]
         visible = [int(i) for i in report.counted if int(i) in self.records]
         for instance_id in visible:
@@ -317,4 +317,5 @@ class Mapper:
         if self.background_group is None or self.background_record is None:
             return None
         meshing = self.config.meshing
-        return extract_mesh(self.background_group, 0, meshing.voxel_size_m, meshing.max_lattice_side, warp_device)
+        return extract_mesh(self.background_group, 0, meshing.background_voxel_size_m,
+                            meshing.background_max_lattice_side, warp_device)

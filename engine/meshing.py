@@ -16,7 +16,7 @@ def lattice_side(world_to_cube: np.ndarray, voxel_size_m: float, max_side: int) 
     return int(np.clip(np.ceil(cube_side_m / voxel_size_m) + 1, 8, max_side))
 
 
-def _query(group, points: np.ndarray, slot: int, points_are_world: bool):
+def _query(group, points: np.ndarray, slot: int, points_are_world: bool, with_color: bool):
     models, kernels = group.models, group.kernels
     occupancy = np.empty(len(points), np.float64)
     rgb = np.empty((len(points), 3), np.float64)
@@ -27,7 +27,7 @@ def _query(group, points: np.ndarray, slot: int, points_are_world: bool):
         points_device = ti.ndarray(kernels.dtype, chunk.shape)
         points_device.from_numpy(chunk)
         occ, col = kernels.query(models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color,
-                                 models.world_to_cube, points_device, index, points_are_world)
+                                 models.world_to_cube, points_device, index, points_are_world, with_color)
         occupancy[start:start + len(chunk)] = occ.to_numpy()[: len(chunk)]
         rgb[start:start + len(chunk)] = col.to_numpy()[: len(chunk)]
     return occupancy, rgb
@@ -43,13 +43,13 @@ def extract_mesh(group, slot: int, voxel_size_m: float, max_side: int = 256,
     n = lattice_side(world_to_cube, voxel_size_m, max_side)
     axis = np.linspace(0.0, 1.0, n)
     grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
-    occupancy, _ = _query(group, grid, slot, points_are_world=False)
+    occupancy, _ = _query(group, grid, slot, points_are_world=False, with_color=False)
     lattice_to_cube = np.diag([1.0 / (n - 1)] * 3 + [1.0])
     lattice_to_world = cube_to_world(world_to_cube) @ lattice_to_cube
     vertices, faces = marching_cubes(occupancy.reshape(n, n, n), lattice_to_world, device=warp_device)
     if len(faces) == 0:
         return None
-    _, rgb = _query(group, vertices, slot, points_are_world=True)
+    _, rgb = _query(group, vertices, slot, points_are_world=True, with_color=True)
     colors = np.concatenate([np.clip(np.rint(rgb * 255), 0, 255), np.full((len(rgb), 1), 255)], axis=1)
     return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors.astype(np.uint8), process=False)
 

@@ -281,9 +281,11 @@ class NeuralFieldKernels:
         return rgb, depth, mask
 
     def query(self, grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube, points, object_index,
-              points_are_world: bool):
+              points_are_world: bool, with_color: bool = True):
         """(occupancy [P], rgb [P,3]) ndarrays of params row object_index[p] (int32 [P]) at
-        points [P,3] (world coordinates if points_are_world, else cube); 0 outside the cube."""
+        points [P,3] (world coordinates if points_are_world, else cube); 0 outside the cube.
+        with_color=False skips the colour grid and MLP (rgb stays 0): occupancy lattices for
+        marching cubes need only the geometry."""
         count = points.shape[0]
         capacity = self._check_params(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube)
         self._check_array("points", points, (count, 3))
@@ -293,7 +295,7 @@ class NeuralFieldKernels:
         act_g = self._sample_buffer("query_act_geometry", 1, count, self.geometry.activation_width)
         act_c = self._sample_buffer("query_act_color", 1, count, self.color.activation_width)
         self._query(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube, points, object_index,
-                    1 if points_are_world else 0, occupancy, rgb, act_g, act_c)
+                    1 if points_are_world else 0, occupancy, rgb, act_g, act_c, bool(with_color))
         return occupancy, rgb
 
     def embed(self, grid, points_cube, object_index):
@@ -784,7 +786,7 @@ class NeuralFieldKernels:
         @ti.kernel
         def query(grid_shape: arr2, grid_color: arr2, mlp_geometry: arr2, mlp_color: arr2, world_to_cube: arr3,
                   points: arr2, object_index: idx1, points_are_world: ti.i32, out_occupancy: arr1, out_rgb: arr2,
-                  act_g: arr3, act_c: arr3):
+                  act_g: arr3, act_c: arr3, with_color: ti.template()):
             for p in range(points.shape[0]):
                 slot = object_index[p]
                 x = ti.Vector([points[p, a] for a in ti.static(range(3))])
@@ -794,7 +796,7 @@ class NeuralFieldKernels:
                 rgb = ti.Vector([zero, zero, zero], dt=dt)
                 if inside(x):
                     occupancy, _, rgb = field_at(grid_shape, grid_color, mlp_geometry, mlp_color, act_g, act_c,
-                                                 slot, 0, p, x, True)
+                                                 slot, 0, p, x, with_color)
                 out_occupancy[p] = occupancy
                 for a in ti.static(range(3)):
                     out_rgb[p, a] = rgb[a]

@@ -149,7 +149,8 @@ def test_box_growth_resamples_grids_and_keeps_the_rendered_depth(smoke_scene, re
     error_before = np.median(np.abs(depth_before[on_object] - frame.depth[on_object]))
     assert error_before < 0.01, "the trained mug renders at its measured depth"
     extent = record.upper - record.lower
-    mapper._grow(mapper.objects_group, record, record.lower - 0.3 * extent, record.upper + 0.3 * extent)
+    mapper._grow(mapper.objects_group, [record], [(record.lower - 0.3 * extent, record.upper + 0.3 * extent)],
+                 frame_index=len(reports))
     depth_after, mask_after = _render_depth(mapper, record, frame)
     error_after = np.median(np.abs(depth_after[on_object] - frame.depth[on_object]))
     silhouette_kept = np.mean(mask_after[on_object] > 0.5)
