@@ -134,3 +134,12 @@ def project_to_pixels(points_world: np.ndarray, intrinsics: Intrinsics, T_wc: np
     u = np.where(inside, u, 0).astype(np.int64)
     v = np.where(inside, v, 0).astype(np.int64)
     return z, u, v, inside
+
+
+def count_mask_pixels(instance: np.ndarray, min_pixels: int) -> tuple[dict[int, int], np.ndarray]:
+    """(pixels per instance id present, background excluded; sorted ids with >= min_pixels)."""
+    histogram = np.bincount(instance.reshape(-1), minlength=1)
+    present = np.flatnonzero(histogram)
+    pixel_counts = {int(i): int(histogram[i]) for i in present if i != 0}
+    counted = np.array(sorted(i for i, n in pixel_counts.items() if n >= min_pixels), dtype=np.int64)
+    return pixel_counts, counted

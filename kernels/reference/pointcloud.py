@@ -39,7 +39,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kernels.reference.boxes import BOX_MARGIN, grow_boxes
-from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_label_image, as_pose, backproject
+from kernels.reference.geometry_inputs import (as_depth, as_intrinsics, as_label_image, as_pose, backproject,
+                                              count_mask_pixels)
 
 NEIGHBOUR_OFFSETS = np.array(
     [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
@@ -276,12 +277,7 @@ class ReferenceObjectClouds:
         instance = as_label_image(instance, depth.shape, "instance")
         camera = as_intrinsics(intrinsics)
         pose = as_pose(T_wc)
-        histogram = np.bincount(instance.reshape(-1), minlength=1)
-        present = np.flatnonzero(histogram)
-        pixel_counts = {int(i): int(histogram[i]) for i in present if i != 0}
-        counted = np.array(
-            sorted(i for i, n in pixel_counts.items() if n >= self.config.min_mask_pixels), dtype=np.int64
-        )
+        pixel_counts, counted = count_mask_pixels(instance, self.config.min_mask_pixels)
         for instance_id in counted:
             if int(instance_id) not in self._slot_of_id:
                 self._slot_of_id[int(instance_id)] = len(self._objects)

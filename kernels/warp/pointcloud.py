@@ -19,7 +19,8 @@ import numpy as np
 import warp as wp
 
 from kernels.reference.boxes import grow_boxes
-from kernels.reference.geometry_inputs import MAX_INSTANCE_ID, as_depth, as_intrinsics, as_label_image, as_pose
+from kernels.reference.geometry_inputs import (MAX_INSTANCE_ID, as_depth, as_intrinsics, as_label_image, as_pose,
+                                              count_mask_pixels)
 from kernels.reference.pointcloud import (
     GrowthReport,
     ObjectBoxes,
@@ -466,12 +467,7 @@ class ObjectClouds:
         pose = as_pose(T_wc)
         # The host needs the ids present to assign slots before the insertion launch, and the image
         # is on the host already: counting here costs ~1 ms and saves a device round trip.
-        histogram = np.bincount(instance.reshape(-1), minlength=1)
-        present = np.flatnonzero(histogram)
-        pixel_counts = {int(i): int(histogram[i]) for i in present if i != 0}
-        counted = np.array(
-            sorted(i for i, n in pixel_counts.items() if n >= self.config.min_mask_pixels), dtype=np.int64
-        )
+        pixel_counts, counted = count_mask_pixels(instance, self.config.min_mask_pixels)
         new_ids = [int(i) for i in counted if self._slot_of_id_host[i] < 0]
         for instance_id in new_ids:
             self._add_object(instance_id)
