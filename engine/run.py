@@ -12,6 +12,7 @@ Run folder:
 """
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -88,12 +89,12 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
         if previous != json.loads(json.dumps(resolved)):
             raise RunError(f"{saved_config}: the saved config differs from this invocation's; resume with the "
                            f"same dataset, --frames, --config and --seed")
-    elif checkpoint_path.exists():
-        checkpoint_path.unlink()
+    backend = select(config.backend)  # before writing anything: a missing GPU leaves no half run behind
+    if not resume:
+        _remove_previous_outputs(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "config.json", resolved)
 
-    backend = select(config.backend)
     if method == "ours":
         from engine.mapper import Mapper
         mapper = Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
@@ -168,6 +169,17 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
                "frames": total, "method": method, "backend": config.backend}
     write_json(out_dir / "timings.json", timings)
     return RunResult(out_dir, total, meshes, timings)
+
+
+def _remove_previous_outputs(out_dir: Path) -> None:
+    """A fresh run into an old run folder must not leave the old run's meshes to be evaluated."""
+    if not out_dir.is_dir():
+        return
+    for name in ("checkpoint.npz", "scene.ply", "timings.json", "losses.jsonl", "config.json"):
+        (out_dir / name).unlink(missing_ok=True)
+    for folder in [out_dir / "meshes", out_dir / "eval", *out_dir.glob("meshes_frame_*")]:
+        if folder.is_dir():
+            shutil.rmtree(folder)
 
 
 def _write_meshes(folder: Path, mapper, warp_device: str, method: str = "ours", write_scene: bool = True) -> dict:

@@ -39,6 +39,7 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    from engine.backend import BackendUnavailable
     from engine.config import ConfigError, load_config
     from engine.datasets import DatasetError
     from engine.run import RunError, reconstruct
@@ -53,7 +54,7 @@ def main(argv=None) -> int:
         result = reconstruct(args.dataset, args.out, config=config, method=args.method, frames=args.frames,
                              resume=args.resume, layout=args.layout, intrinsics=intrinsics,
                              progress=not args.no_progress)
-    except (ConfigError, DatasetError, RunError) as error:
+    except (BackendUnavailable, ConfigError, DatasetError, RunError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     mean = result.timings["mean"]

@@ -48,11 +48,14 @@ class MeshEntryConfig:
                           self.image_width, self.image_height)
 
 
-def render_mesh_views(mesh, uv, texture, config: MeshEntryConfig = MeshEntryConfig()) -> list[RenderedView]:
-    """Views of a textured mesh (its own frame, z up) from `config.views` orbit poses; instance 1 = the mesh."""
+def render_mesh_views(mesh, uv, texture, config: MeshEntryConfig = MeshEntryConfig(),
+                      colour=(0.7, 0.7, 0.7)) -> list[RenderedView]:
+    """Views of a textured mesh (its own frame, z up) from `config.views` orbit poses; instance 1 = the mesh.
+
+    uv/texture None: the mesh is the flat `colour` (RGB in [0, 1])."""
     lower, upper = mesh.bounds
     renderer = RaycastRenderer()
-    renderer.add(mesh, 1, uv=uv, texture=texture)
+    renderer.add(mesh, 1, uv=uv, texture=texture, colour=colour)
     poses = orbit_poses(0.5 * (lower + upper), config.distance_factor * float(np.max(upper - lower)), config.views,
                         np.random.default_rng(config.seed), config.elevation_deg)
     return [renderer.render(pose, config.intrinsics) for pose in poses]
