@@ -34,6 +34,8 @@ def parse(argv):
     parser.add_argument("--repeats", type=int, default=5, help="timed steps after 2 warm-up steps (count)")
     parser.add_argument("--dtype", choices=("f32", "f64"), default="f32", help="float type of the kernels")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random models and rays")
+    parser.add_argument("--mlp-block", type=int, default=None,
+                        help="outputs per pass of a hidden layer (count; default: build_kernels' default)")
     return parser.parse_args(argv)
 
 
@@ -64,7 +66,7 @@ def main(argv) -> int:
                    ("ray_origin", "ray_dir", "sample_t", "target_rgb", "target_depth", "target_mask", "ray_weight")]
     slots_nd = as_ndarray(slots, ti.i32)
     active = np.ones(args.objects, dtype=np.int32)
-    kernels = build_kernels(spec, dtype)
+    kernels = build_kernels(spec, dtype, mlp_block=args.mlp_block)
     config, adam = LossConfig(), AdamWConfig()
 
     def step():

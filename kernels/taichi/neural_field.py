@@ -99,7 +99,7 @@ def _check_elements(name: str, shape) -> None:
 
 def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
                   feature_major: bool | None = None, reduction_tile: int | None = None,
-                  interleaved_reduction: bool | None = None) -> "NeuralFieldKernels":
+                  interleaved_reduction: bool | None = None, mlp_block: int | None = None) -> "NeuralFieldKernels":
     """Kernels for `spec` in `dtype` (ti.f32 or ti.f64); cached, so equal arguments share compiles.
 
     render_samples: compile-time samples per ray of `render` (24 for keyframe synthesis).
@@ -111,6 +111,9 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
         object; default 1024 on CUDA, 2048 on CPU).
     interleaved_reduction: tile t holds samples t, t + tiles, ... instead of a contiguous range
         (default on CUDA: coalesced reads across a warp; contiguous on CPU: cache-friendly).
+    mlp_block: outputs per pass of a hidden layer in the per-sample forward (inputs per pass in
+        its backward): each scratch input is read once per block, with `mlp_block` accumulators in
+        registers (default 4; must divide the hidden widths to take effect).
     """
     backend = runtime.current_backend()
     if backend is None:
@@ -123,9 +126,13 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
         reduction_tile = 1024 if backend == "gpu" else 2048
     if interleaved_reduction is None:
         interleaved_reduction = backend == "gpu"
-    if int(reduction_tile) < 1 or int(render_samples) < 1:
-        raise ValueError(f"reduction_tile and render_samples must be >= 1, got {reduction_tile}, {render_samples}")
-    key = (spec, dtype, int(render_samples), bool(feature_major), int(reduction_tile), bool(interleaved_reduction))
+    if mlp_block is None:
+        mlp_block = 4
+    if int(reduction_tile) < 1 or int(render_samples) < 1 or int(mlp_block) < 1:
+        raise ValueError(f"reduction_tile, render_samples and mlp_block must be >= 1, got {reduction_tile}, "
+                         f"{render_samples}, {mlp_block}")
+    key = (spec, dtype, int(render_samples), bool(feature_major), int(reduction_tile), bool(interleaved_reduction),
+           int(mlp_block))
     if key not in _BUILT:
         _BUILT[key] = NeuralFieldKernels(spec, dtype, *key[2:])
     return _BUILT[key]
@@ -136,15 +143,16 @@ class NeuralFieldKernels:
     (indices int32); see each method for shapes."""
 
     def __init__(self, spec: ModelSpec, dtype, render_samples: int, feature_major: bool, reduction_tile: int,
-                 interleaved_reduction: bool):
+                 interleaved_reduction: bool, mlp_block: int = 4):
         self.spec, self.dtype, self.render_samples = spec, dtype, render_samples
         self.feature_major, self.reduction_tile = feature_major, reduction_tile
         self.interleaved_reduction = interleaved_reduction
         self.register_block = 4
-        """Outputs per pass of a hidden layer (and inputs per pass of its backward): inputs are
-        loaded once per block of 4 outputs instead of once per output, 4 accumulators in registers;
-        the weight-gradient reduction uses 4 x 8 blocks. Only blocks are unrolled, never the
-        64-wide loops."""
+        """Rows of the weight-gradient reduction's register blocks (4 x 8). Only blocks are
+        unrolled, never the 64-wide loops."""
+        self.mlp_block = mlp_block
+        """Outputs per pass of a hidden layer (inputs per pass of its backward): each input is
+        loaded once per block of outputs instead of once per output."""
         self.numpy_dtype = np.float32 if dtype == ti.f32 else np.float64
         self.geometry = _MlpLayout.of(spec.geometry_widths)
         self.color = _MlpLayout.of(spec.color_widths)
@@ -317,6 +325,7 @@ class NeuralFieldKernels:
         feature_major = self.feature_major
         tile = self.reduction_tile
         block = self.register_block
+        mlp_block = self.mlp_block
         interleaved = self.interleaved_reduction
         arr1 = ti.types.ndarray(dtype=dt, ndim=1)
         arr2 = ti.types.ndarray(dtype=dt, ndim=2)
@@ -429,22 +438,22 @@ class NeuralFieldKernels:
                 w_off, b_off, fan_in, fan_out = ti.static(layout.layers[layer])
                 in_col = ti.static(layout.input_columns[layer])
                 out_col = ti.static(layout.input_columns[layer + 1])
-                if ti.static(fan_out % block == 0):
-                    # `block` outputs per pass: each input is loaded once per block, not per output
-                    for jb in range(fan_out // block):
-                        acc = ti.Vector([params[slot, b_off + jb * block + q] for q in ti.static(range(block))])
+                if ti.static(fan_out % mlp_block == 0):
+                    # `mlp_block` outputs per pass: each input is loaded once per mlp_block, not per output
+                    for jb in range(fan_out // mlp_block):
+                        acc = ti.Vector([params[slot, b_off + jb * mlp_block + q] for q in ti.static(range(mlp_block))])
                         if ti.static(fan_in <= 4):
                             for i in ti.static(range(fan_in)):
                                 a = sget(act, ks, n, in_col + i)
-                                for q in ti.static(range(block)):
-                                    acc[q] += params[slot, w_off + (jb * block + q) * fan_in + i] * a
+                                for q in ti.static(range(mlp_block)):
+                                    acc[q] += params[slot, w_off + (jb * mlp_block + q) * fan_in + i] * a
                         else:
                             for i in range(fan_in):
                                 a = sget(act, ks, n, in_col + i)
-                                for q in ti.static(range(block)):
-                                    acc[q] += params[slot, w_off + (jb * block + q) * fan_in + i] * a
-                        for q in ti.static(range(block)):
-                            sset(act, ks, n, out_col + jb * block + q, ti.max(acc[q], 0.0))
+                                for q in ti.static(range(mlp_block)):
+                                    acc[q] += params[slot, w_off + (jb * mlp_block + q) * fan_in + i] * a
+                        for q in ti.static(range(mlp_block)):
+                            sset(act, ks, n, out_col + jb * mlp_block + q, ti.max(acc[q], 0.0))
                 else:
                     for j in range(fan_out):
                         sset(act, ks, n, out_col + j,
@@ -474,16 +483,16 @@ class NeuralFieldKernels:
                 in_col = ti.static(layout.input_columns[layer])
                 out_delta_col = ti.static(layout.delta_columns[layer])
                 prev_delta_col = ti.static(layout.delta_columns[layer - 1])
-                if ti.static(fan_out > 4 and fan_in % block == 0):
-                    # `block` inputs per pass: each output delta is loaded once per block
-                    for ib in range(fan_in // block):
-                        acc = ti.Vector([zero] * block, dt=dt)
+                if ti.static(fan_out > 4 and fan_in % mlp_block == 0):
+                    # `mlp_block` inputs per pass: each output delta is loaded once per mlp_block
+                    for ib in range(fan_in // mlp_block):
+                        acc = ti.Vector([zero] * mlp_block, dt=dt)
                         for j in range(fan_out):
                             d = sget(delta, ks, n, out_delta_col + j)
-                            for q in ti.static(range(block)):
-                                acc[q] += params[slot, w_off + j * fan_in + ib * block + q] * d
-                        for q in ti.static(range(block)):
-                            i = ib * block + q
+                            for q in ti.static(range(mlp_block)):
+                                acc[q] += params[slot, w_off + j * fan_in + ib * mlp_block + q] * d
+                        for q in ti.static(range(mlp_block)):
+                            i = ib * mlp_block + q
                             active = sget(act, ks, n, in_col + i) > 0.0
                             sset(delta, ks, n, prev_delta_col + i, acc[q] if active else ti.cast(zero, dt))
                 else:

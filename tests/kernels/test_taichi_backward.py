@@ -90,7 +90,8 @@ def test_depth_normaliser_is_a_stop_gradient():
     pytest.param(ti.f32, 1e-3, {}, id="f32-default"),
     # the other scratch layout and the CUDA reduction order, checked on CPU
     pytest.param(ti.f64, 1e-5, {"feature_major": False, "interleaved_reduction": True, "reduction_tile": 1000},
-                 id="f64-sample-major-interleaved")])
+                 id="f64-sample-major-interleaved"),
+    pytest.param(ti.f64, 1e-5, {"mlp_block": 16}, id="f64-mlp-block-16")])
 def test_taichi_gradients_match_reference(dtype, tolerance, options):
     # 2800 samples per object: several reduction tiles (the last one partial) are summed
     params, slots, rays = make_case(seed=14, capacity=3, slots=[2, 0], rays=200)

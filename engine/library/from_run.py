@@ -1,0 +1,225 @@
+"""Library entries from a finished reconstruction run (paper §3.3: objects of earlier videos).
+
+Every object model in a run folder's `checkpoint.npz` becomes an entry: the parameters as trained,
+the box of the object's record, the category from the run dataset's scene.json (when it has one),
+and a cloud and descriptor from renders of the model (`render_image`) at a few of the object's own
+keyframe poses, read from the checkpoint's frame store. Entries are expressed in the object's
+frame: x_object = rotation x_world + translation of its record (identity for objects the run
+started from scratch, so their object frame is the run's world frame).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from engine.camera import Intrinsics
+from engine.library.fit import INSTANCE, entry_name
+
+UNKNOWN_CATEGORY = "unknown"
+"""Category of objects whose run dataset has no scene.json category for them."""
+
+
+class RunLibraryError(ValueError):
+    """A run folder cannot be turned into library entries (the message names the file)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunEntryConfig:
+    """How entries are built from a run's object models."""
+
+    views: int = 4
+    """Keyframe poses of each object the model is rendered from (spread over its keyframes)."""
+    render_scale: float = 1.0
+    """Render size as a fraction of the run's image size."""
+    min_opacity: float = 0.5
+    """A rendered pixel belongs to the object where the accumulated opacity reaches this."""
+    backend: str = "cpu"
+    """Taichi backend the renders run on ('cpu' or 'gpu')."""
+
+
+@dataclasses.dataclass
+class RunObject:
+    """What a run says about one object."""
+
+    instance_id: int
+    slot: int
+    lower: np.ndarray
+    upper: np.ndarray
+    T_object_world: np.ndarray
+    """[4, 4] world -> object rigid map of the record."""
+    keyframe_poses: list[np.ndarray]
+    """T_wc of the object's keyframes (and recent frames showing it), world frame."""
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunLibraryError(f"{path}: missing (not a reconstruct.py run folder?)") from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise RunLibraryError(f"{path}: unreadable ({error})") from None
+
+
+def _dataset_info(resolved: dict, store_shape: tuple[int, int], where: Path):
+    """(intrinsics, instance id -> category) from the run's dataset; a pinhole guess and no
+    categories when the dataset is gone or has no scene.json."""
+    from engine.datasets import DatasetError, read_scene_json
+
+    dataset = Path(resolved.get("dataset", {}).get("path", ""))
+    scene_json = dataset / "scene.json"
+    if scene_json.is_file():
+        try:
+            metadata = read_scene_json(scene_json)
+            return metadata.intrinsics, {o.instance_id: o.category for o in metadata.objects}
+        except DatasetError as error:
+            warnings.warn(f"{scene_json}: unreadable ({error}); categories set to {UNKNOWN_CATEGORY!r}")
+    try:
+        from engine.datasets import open_sequence
+
+        intrinsics = open_sequence(dataset, layout=resolved["dataset"].get("layout", "auto")).intrinsics
+    except Exception as error:  # noqa: BLE001 - any failure to reopen the dataset means: fall back
+        height, width = store_shape
+        focal = (height / 2) / np.tan(np.radians(30.0))
+        intrinsics = Intrinsics(focal, focal, width / 2 - 0.5, height / 2 - 0.5, width, height)
+        warnings.warn(f"{where}: cannot reopen the run dataset {dataset} ({error}); rendering with a 60 degree "
+                      f"pinhole guess, categories {UNKNOWN_CATEGORY!r}")
+    return intrinsics, {}
+
+
+def run_objects(header: dict, store: dict) -> list[RunObject]:
+    """The objects of a checkpoint header, with the world poses of their keyframes (store slots)."""
+    from engine.objects import ObjectRecord
+
+    mapper = header["mapper"]
+    keyframes = mapper.get("keyframes", {})
+    poses = np.asarray(store["pose"], np.float64)
+    objects = []
+    for data in sorted(mapper["records"], key=lambda r: r["instance_id"]):
+        record = ObjectRecord.from_json(data)
+        slots = [int(ref[0]) for ref in keyframes.get("buffers", {}).get(str(record.instance_id), [])]
+        slots += [int(slot) for slot, _, boxes in keyframes.get("recent", []) if str(record.instance_id) in boxes]
+        unique = list(dict.fromkeys(s for s in slots if 0 <= s < len(poses)))
+        T_object_world = np.eye(4)
+        T_object_world[:3, :3], T_object_world[:3, 3] = record.rotation, record.translation
+        objects.append(RunObject(record.instance_id, record.slot, record.lower, record.upper, T_object_world,
+                                 [poses[s] for s in unique]))
+    return objects
+
+
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    # Poses went through float32 in the frame store; re-orthonormalise so check_rigid accepts them.
+    u, _, vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    return out
+
+
+def model_views(kernels, models, slot: int, poses_world, T_object_world: np.ndarray, intrinsics: Intrinsics,
+                min_opacity: float = 0.5):
+    """RenderedViews (object-frame poses, instance 1 where opacity >= min_opacity) of one model."""
+    from engine.library.views import RenderedView
+    from kernels.taichi.neural_field import render_image
+
+    views = []
+    for T_wc in poses_world:
+        rgb, depth, opacity = render_image(kernels, models.grid_shape, models.grid_color, models.mlp_geometry,
+                                           models.mlp_color, models.world_to_cube, slot, T_wc, intrinsics.fx,
+                                           intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.width,
+                                           intrinsics.height)
+        seen = opacity >= min_opacity
+        safe = np.where(seen, opacity, 1.0)
+        # The render accumulates weight x colour and weight x depth: normalise by the weight.
+        views.append(RenderedView(rgb=np.where(seen[..., None], np.clip(rgb / safe[..., None], 0, 1), 0).astype(np.float32),
+                                  depth=np.where(seen, depth / safe, 0.0).astype(np.float32),
+                                  instance=seen.astype(np.int32) * INSTANCE,
+                                  T_wc=_orthonormal(T_object_world @ T_wc), intrinsics=intrinsics))
+    return views
+
+
+def _spread(items: list, count: int) -> list:
+    if len(items) <= count:
+        return list(items)
+    return [items[int(i)] for i in np.round(np.linspace(0, len(items) - 1, count)).astype(int)]
+
+
+def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEntryConfig(), descriptor=None,
+                     name_prefix: str | None = None,
+                     on_object: Callable[[int, str], None] | None = None) -> list:
+    """One LibraryEntry per object model of a reconstruct.py run folder (config.json + checkpoint.npz).
+
+    Objects whose model renders no pixel above `min_opacity` from any of its poses are skipped with
+    a warning (there is no surface to register against). on_object(instance_id, status) reports
+    progress.
+    """
+    import taichi as ti
+
+    from engine import checkpoint as checkpoints
+    from engine.backend import select
+    from engine.config import ConfigError, load_config
+    from engine.library.build import assemble_entry, cloud_from_views
+    from engine.library.descriptor import HandcraftedDescriptor
+    from engine.library.registration import voxel_size_for
+    from engine.library.store import ModelParameters, Provenance
+    from engine.objects import cube_transform
+    from kernels.taichi.neural_field import build_kernels
+    from kernels.taichi.params import ObjectModels
+
+    run_dir = Path(run_dir)
+    resolved = _read_json(run_dir / "config.json")
+    if resolved.get("method", "ours") != "ours":
+        raise RunLibraryError(f"{run_dir / 'config.json'}: method {resolved.get('method')!r} has no object models")
+    try:
+        mapper = load_config(resolved["mapper"])
+    except (KeyError, ConfigError) as error:
+        raise RunLibraryError(f"{run_dir / 'config.json'}: bad mapper config ({error})") from None
+    try:
+        arrays, header = checkpoints.load(run_dir / "checkpoint.npz")
+    except checkpoints.CheckpointError as error:
+        raise RunLibraryError(str(error)) from None
+    select(config.backend, warp=False)
+    dtype = ti.f64 if mapper.dtype == "f64" else ti.f32
+    spec = mapper.model.spec(mapper.sampling.samples_per_ray)
+    models = ObjectModels(spec, dtype, capacity=1)
+    try:
+        models.load_state_dict(arrays["objects"])
+    except (KeyError, ValueError) as error:
+        raise RunLibraryError(f"{run_dir / 'checkpoint.npz'}: object models do not match config.json ({error})") \
+            from None
+    kernels = build_kernels(spec, dtype)
+    store = arrays["store"]
+    intrinsics, categories = _dataset_info(resolved, tuple(np.asarray(store["rgb"]).shape[1:3]), run_dir)
+    if config.render_scale != 1.0:
+        intrinsics = intrinsics.scaled(config.render_scale)
+    descriptor = descriptor or HandcraftedDescriptor()
+    min_pixels = getattr(getattr(descriptor, "config", None), "min_mask_pixels", 1)
+    prefix = name_prefix or run_dir.resolve().name
+    entries = []
+    for obj in run_objects(header, store):
+        if not obj.keyframe_poses:
+            warnings.warn(f"{run_dir}: object {obj.instance_id} has no keyframe in the checkpoint; skipped")
+            continue
+        views = model_views(kernels, models, obj.slot, _spread(obj.keyframe_poses, config.views), obj.T_object_world,
+                            intrinsics, config.min_opacity)
+        views = [view for view in views if int(np.count_nonzero(view.instance == INSTANCE)) >= min_pixels]
+        if not views:
+            warnings.warn(f"{run_dir}: object {obj.instance_id}: its model renders fewer than {min_pixels} pixels "
+                          f"above opacity {config.min_opacity} from every keyframe pose; skipped")
+            if on_object is not None:
+                on_object(obj.instance_id, "skipped")
+            continue
+        values = models.get_object(obj.slot)
+        model = ModelParameters.from_object(values, spec, object_to_cube=cube_transform(obj.lower, obj.upper))
+        cloud = cloud_from_views(views, voxel_size_for(obj.upper - obj.lower))
+        entries.append(assemble_entry(entry_name(f"{prefix}_obj{obj.instance_id}"),
+                                      categories.get(obj.instance_id, UNKNOWN_CATEGORY), model, obj.lower, obj.upper,
+                                      cloud, views, Provenance.from_run(run_dir.resolve(), obj.instance_id),
+                                      descriptor))
+        if on_object is not None:
+            on_object(obj.instance_id, "built")
+    return entries
