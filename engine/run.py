@@ -185,7 +185,8 @@ def _remove_previous_outputs(out_dir: Path) -> None:
 def _write_meshes(folder: Path, mapper, warp_device: str, method: str = "ours", write_scene: bool = True) -> dict:
     if method == "ours":
         meshes = mapper.extract_meshes(warp_device)
-        background = mapper.extract_background_mesh(warp_device)
+        # Intermediate snapshots hold objects only: the room-sized background mesh is the slow part.
+        background = mapper.extract_background_mesh(warp_device) if write_scene else None
     else:
         meshes = mapper.meshes()
         background = mapper.scene_mesh()

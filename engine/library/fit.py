@@ -315,14 +315,22 @@ class MeshFitConfig:
     """Steps, rays, seed, model and optimiser settings of the fit; its seed also places the views."""
 
 
+def describable(views, descriptor) -> list:
+    """The RenderedViews whose object mask (instance 1) is large enough for `descriptor` to describe."""
+    min_pixels = getattr(getattr(descriptor, "config", None), "min_mask_pixels", 1)
+    return [view for view in views if int(np.count_nonzero(view.instance == INSTANCE)) >= min_pixels]
+
+
 def fit_mesh_entry(source: MeshSource, config: MeshFitConfig = MeshFitConfig(), descriptor=None,
                    on_step: Callable[[int, float], None] | None = None):
     """A LibraryEntry of one mesh: renders -> fitted model -> cloud, FPFH, descriptor, keyframes.
 
     Everything is in the mesh's frame. The cloud is back-projected from the renders' depth (the
-    surface the model was fitted to; `engine.library.build.cloud_from_views`).
+    surface the model was fitted to; `engine.library.build.cloud_from_views`). Renders showing too
+    little of the object for the descriptor are left out of the fit, the keyframes and the descriptor.
     """
     from engine.library.build import MeshEntryConfig, assemble_entry, cloud_from_views, render_mesh_views
+    from engine.library.descriptor import HandcraftedDescriptor
     from engine.library.registration import voxel_size_for
     from engine.library.store import ModelParameters, Provenance
 
@@ -330,10 +338,11 @@ def fit_mesh_entry(source: MeshSource, config: MeshFitConfig = MeshFitConfig(), 
     render = MeshEntryConfig(views=config.views, distance_factor=config.distance_factor,
                              elevation_deg=config.elevation_deg, image_width=config.image_size,
                              image_height=config.image_size, fov_y_deg=config.fov_y_deg, seed=config.fit.seed)
-    rendered = render_mesh_views(mesh, uv, texture, render, colour=colour)
-    seen = [view for view in rendered if np.any(view.instance == INSTANCE)]
+    descriptor = descriptor or HandcraftedDescriptor()
+    seen = describable(render_mesh_views(mesh, uv, texture, render, colour=colour), descriptor)
     if not seen:
-        raise ValueError(f"{source.mesh_path}: no render sees the mesh")
+        raise ValueError(f"{source.mesh_path}: no render shows enough of the mesh to describe it "
+                         f"(renders of {config.image_size} px too small?)")
     lower, upper = (np.asarray(b, np.float64) for b in mesh.bounds)
     margin = 0.5 * config.box_margin_frac * (upper - lower)
     lower, upper = lower - margin, upper + margin

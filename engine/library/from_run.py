@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from engine.camera import Intrinsics
-from engine.library.fit import INSTANCE, entry_name
+from engine.library.fit import INSTANCE, describable, entry_name
 
 UNKNOWN_CATEGORY = "unknown"
 """Category of objects whose run dataset has no scene.json category for them."""
@@ -135,8 +135,8 @@ def model_views(kernels, models, slot: int, poses_world, T_object_world: np.ndar
         seen = opacity >= min_opacity
         safe = np.where(seen, opacity, 1.0)
         # The render accumulates weight x colour and weight x depth: normalise by the weight.
-        views.append(RenderedView(rgb=np.where(seen[..., None], np.clip(rgb / safe[..., None], 0, 1), 0).astype(np.float32),
-                                  depth=np.where(seen, depth / safe, 0.0).astype(np.float32),
+        colour = np.where(seen[..., None], np.clip(rgb / safe[..., None], 0, 1), 0).astype(np.float32)
+        views.append(RenderedView(rgb=colour, depth=np.where(seen, depth / safe, 0.0).astype(np.float32),
                                   instance=seen.astype(np.int32) * INSTANCE,
                                   T_wc=_orthonormal(T_object_world @ T_wc), intrinsics=intrinsics))
     return views
@@ -153,9 +153,9 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
                      on_object: Callable[[int, str], None] | None = None) -> list:
     """One LibraryEntry per object model of a reconstruct.py run folder (config.json + checkpoint.npz).
 
-    Objects whose model renders no pixel above `min_opacity` from any of its poses are skipped with
-    a warning (there is no surface to register against). on_object(instance_id, status) reports
-    progress.
+    Objects without keyframes, or whose model renders too few pixels above `min_opacity` from
+    every pose for the descriptor, are skipped with a warning (no surface to register against).
+    on_object(instance_id, status) reports progress.
     """
     import taichi as ti
 
@@ -197,19 +197,20 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     if config.render_scale != 1.0:
         intrinsics = intrinsics.scaled(config.render_scale)
     descriptor = descriptor or HandcraftedDescriptor()
-    min_pixels = getattr(getattr(descriptor, "config", None), "min_mask_pixels", 1)
     prefix = name_prefix or run_dir.resolve().name
     entries = []
     for obj in run_objects(header, store):
         if not obj.keyframe_poses:
             warnings.warn(f"{run_dir}: object {obj.instance_id} has no keyframe in the checkpoint; skipped")
+            if on_object is not None:
+                on_object(obj.instance_id, "skipped")
             continue
         views = model_views(kernels, models, obj.slot, _spread(obj.keyframe_poses, config.views), obj.T_object_world,
                             intrinsics, config.min_opacity)
-        views = [view for view in views if int(np.count_nonzero(view.instance == INSTANCE)) >= min_pixels]
+        views = describable(views, descriptor)
         if not views:
-            warnings.warn(f"{run_dir}: object {obj.instance_id}: its model renders fewer than {min_pixels} pixels "
-                          f"above opacity {config.min_opacity} from every keyframe pose; skipped")
+            warnings.warn(f"{run_dir}: object {obj.instance_id}: its model renders too few pixels above opacity "
+                          f"{config.min_opacity} from every keyframe pose to be described; skipped")
             if on_object is not None:
                 on_object(obj.instance_id, "skipped")
             continue

@@ -1,0 +1,136 @@
+#!/usr/bin/env python3
+"""Build an object library: `python tools/build_library.py meshes|run ... --out LIB`.
+
+meshes SCENE_OR_MESH...  every GT object of a generated scene (scene.json objects with a
+                         canonical mesh and a category; give the scene or a sequence folder) or
+                         mesh files (with --category): render views around the mesh (open3d
+                         ray-cast), fit an object model to them (engine/library/fit.py), store it
+                         with its cloud, FPFH features, descriptor and keyframe poses
+run RUN_DIR              every object model of a reconstruct.py run folder becomes an entry
+                         (engine/library/from_run.py)
+
+Entries go to LIB/<name>/ (engine/library/store.py); inspect with `python -m engine.library.cli list LIB`.
+"""
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="library folder to add entries to (created if missing)")
+    parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu",
+                        help="cpu: Taichi x64; gpu: Taichi CUDA (error without CUDA)")
+    parser.add_argument("--descriptor", choices=("handcrafted", "clip"), default="handcrafted",
+                        help="retrieval descriptor of the entries (clip needs --clip-weights)")
+    parser.add_argument("--clip-weights", default=None, help="local open_clip weights file (for --descriptor clip)")
+    parser.add_argument("--overwrite", action="store_true", help="replace entries that already exist")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+    meshes = commands.add_parser("meshes", help="entries fitted to renders of meshes")
+    meshes.add_argument("sources", nargs="+", help="generated scene / sequence folders and/or mesh files "
+                                                   "(metres, object frame)")
+    meshes.add_argument("--category", default=None, help="category of the mesh files given (e.g. mug)")
+    meshes.add_argument("--views", type=int, default=40, help="rendered views per object (count; paper: 40)")
+    meshes.add_argument("--size", type=int, default=256, help="side of the square renders (pixels; paper: 1024)")
+    meshes.add_argument("--steps", type=int, default=500, help="fitting steps per object (count; paper: 500)")
+    meshes.add_argument("--rays", type=int, default=None,
+                        help="training rays per step (count; default: the mapper's rays_per_object, 9600)")
+    meshes.add_argument("--seed", type=int, default=0, help="seed of view placement, initial model and rays (integer)")
+    meshes.add_argument("--config", default=None,
+                        help="JSON file with MapperConfig fields (model sizes, learning rates, loss weights); "
+                             "must match the mapper that will use the library")
+    _common(meshes)
+    run = commands.add_parser("run", help="entries from the object models of a reconstruct.py run")
+    run.add_argument("run_dir", help="run folder (config.json + checkpoint.npz)")
+    run.add_argument("--views", type=int, default=4, help="keyframe poses rendered per object (count)")
+    run.add_argument("--render-scale", type=float, default=1.0,
+                     help="render size as a fraction of the run's image size (unitless, e.g. 0.5)")
+    run.add_argument("--prefix", default=None, help="entry name prefix (default: the run folder's name)")
+    _common(run)
+    return parser.parse_args(argv)
+
+
+def _progress(enabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[status]}"), TimeElapsedColumn(), disable=not enabled)
+
+
+def _add(library, entry, overwrite: bool) -> str:
+    library.add(entry, overwrite=overwrite)
+    return f"  {library.path(entry.name)}  ({entry.category}, {len(entry.points)} points)"
+
+
+def build_meshes(args, library, descriptor) -> int:
+    from engine.config import load_config
+    from engine.library.fit import FitConfig, MeshFitConfig, fit_mesh_entry, mesh_sources
+
+    mapper = load_config(args.config, backend=args.backend, seed=args.seed)
+    config = MeshFitConfig(views=args.views, image_size=args.size,
+                           fit=FitConfig(steps=args.steps, rays_per_step=args.rays, seed=args.seed, mapper=mapper))
+    sources = mesh_sources(args.sources, args.category)
+    existing = [s.name for s in sources if s.name in library and not args.overwrite]
+    if existing:
+        raise ValueError(f"entries {existing} exist in {library.root} (pass --overwrite to replace them)")
+    lines = []
+    with _progress(not args.no_progress) as bar:
+        objects = bar.add_task("objects", total=len(sources), status="")
+        steps = bar.add_task("fit", total=args.steps, status="")
+        for source in sources:
+            bar.reset(steps, total=args.steps, status=source.name)
+            def on_step(step, loss, name=source.name):
+                bar.update(steps, completed=step + 1, status=f"{name} loss {loss:.3f}")
+
+            entry, fitted = fit_mesh_entry(source, config, descriptor, on_step=on_step)
+            lines.append(_add(library, entry, args.overwrite) + f" final loss {fitted['loss']:.4f}")
+            bar.update(objects, advance=1)
+    print(f"added {len(lines)} entries to {library.root}")
+    print("\n".join(lines))
+    return 0
+
+
+def build_run(args, library, descriptor) -> int:
+    from engine.library.from_run import RunEntryConfig, entries_from_run
+
+    config = RunEntryConfig(views=args.views, render_scale=args.render_scale, backend=args.backend)
+    with _progress(not args.no_progress) as bar:
+        task = bar.add_task("objects", total=None, status="")
+        entries = entries_from_run(args.run_dir, config, descriptor, name_prefix=args.prefix,
+                                   on_object=lambda instance, status: bar.update(task, advance=1,
+                                                                                 status=f"{instance} {status}"))
+    existing = [e.name for e in entries if e.name in library and not args.overwrite]
+    if existing:
+        raise ValueError(f"entries {existing} exist in {library.root} (pass --overwrite to replace them)")
+    lines = [_add(library, entry, args.overwrite) for entry in entries]
+    print(f"added {len(lines)} entries to {library.root}")
+    print("\n".join(lines))
+    return 0
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from engine.config import ConfigError
+    from engine.datasets import DatasetError
+    from engine.library.descriptor import DescriptorUnavailable, make_descriptor
+    from engine.library.from_run import RunLibraryError
+    from engine.library.store import Library, LibraryError
+    try:
+        if args.command == "meshes" and (args.views < 1 or args.size < 8 or args.steps < 1):
+            raise ValueError("--views and --steps must be >= 1 and --size >= 8 pixels")
+        descriptor = make_descriptor(args.descriptor, weights_path=args.clip_weights)
+        library = Library(args.out)
+        return (build_meshes if args.command == "meshes" else build_run)(args, library, descriptor)
+    except (ConfigError, DatasetError, DescriptorUnavailable, LibraryError, RunLibraryError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
