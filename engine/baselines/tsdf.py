@@ -174,11 +174,20 @@ class TSDFObjectMapper:
         import open3d as o3d
         import open3d.core as o3c
 
+        if not np.any((depth > 0) & (depth < self.config.depth_max_m)):
+            return  # nothing of this volume in range this frame
         depth_image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, dtype=np.float32))).to(
             o3c.Device(self.config.device))
         multiplier = trunc_m / voxel_m
-        blocks = volume.compute_unique_block_coordinates(depth_image, intrinsic, extrinsic, 1.0,
-                                                         self.config.depth_max_m, multiplier)
+        try:
+            blocks = volume.compute_unique_block_coordinates(depth_image, intrinsic, extrinsic, 1.0,
+                                                             self.config.depth_max_m, multiplier)
+        except RuntimeError as error:
+            # Open3D aborts when no valid pixel reaches a voxel block (a sliver of mask at the
+            # image border): the frame adds nothing to this volume.
+            if "No block is touched" in str(error):
+                return
+            raise
         volume.integrate(blocks, depth_image, color, intrinsic, extrinsic, 1.0, self.config.depth_max_m, multiplier)
 
     def _extract(self, volume) -> trimesh.Trimesh | None:

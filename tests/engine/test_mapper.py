@@ -91,13 +91,24 @@ def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, 
     from engine import checkpoint
     want, _ = checkpoint.load(out / "checkpoint.npz")
     got, _ = checkpoint.load(interrupted / "checkpoint.npz")
+    # Float atomics (gradient scatters, reduction tiles) make CPU runs reproducible only up to
+    # summation order. Adam turns the sign noise of near-zero gradients into full steps, so a few
+    # rarely-seen grid vertices drift by several learning rates (measured: max 0.07, mean 6e-6).
+    # A resume that lost state (optimiser moments, keyframes, clouds, the draws' counters) moves
+    # every parameter (mean >> 1e-4) and the losses by tens of percent.
     for group in ("grid_shape", "mlp_geometry", "grid_color", "mlp_color"):
         a, b = want["objects"][group], got["objects"][group]
-        # Float atomics make CPU runs reproducible only up to summation order.
-        assert np.allclose(a, b, rtol=1e-3, atol=1e-4), (group, np.abs(a - b).max())
-    losses_a = (out / "losses.jsonl").read_text().splitlines()
-    losses_b = (interrupted / "losses.jsonl").read_text().splitlines()
+        difference = np.abs(a.astype(np.float64) - b)
+        assert difference.max() < 0.25 and difference.mean() < 1e-4, (group, difference.max(), difference.mean())
+    for name in ("steps", "adam_v_grid_shape"):
+        np.testing.assert_allclose(want["objects"][name], got["objects"][name], rtol=0.05, atol=1e-9)
+    losses_a = [json.loads(line) for line in (out / "losses.jsonl").read_text().splitlines()]
+    losses_b = [json.loads(line) for line in (interrupted / "losses.jsonl").read_text().splitlines()]
     assert len(losses_a) == len(losses_b) == FRAMES
+    for row_a, row_b in zip(losses_a, losses_b):
+        assert row_a["created"] == row_b["created"] and row_a["grew"] == row_b["grew"]
+    for key, value in losses_a[-1]["losses"].items():
+        assert abs(losses_b[-1]["losses"][key][3] - value[3]) < 0.05 * value[3], key
 
 
 def test_resume_refuses_a_different_config(full_run, smoke_scene):
