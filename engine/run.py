@@ -22,7 +22,7 @@ import trimesh
 from engine import checkpoint as checkpoints
 from engine.atomic_io import write_json, write_text, write_with
 from engine.backend import select
-from engine.config import ConfigError, MapperConfig, to_dict
+from engine.config import MapperConfig, to_dict
 from engine.datasets import open_sequence
 from engine.meshing import scene_mesh
 

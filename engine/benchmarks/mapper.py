@@ -7,7 +7,6 @@ neither). The first `--warmup` frames (kernel compiles, object creation) are exc
 statistics.
 """
 import argparse
-import json
 import time
 
 import numpy as np

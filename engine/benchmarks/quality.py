@@ -19,7 +19,6 @@ This module imports the scene generator (MuJoCo) only when a scene has to be gen
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path

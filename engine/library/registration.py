@@ -372,8 +372,6 @@ def fitness_at(entry, source, T_world_object: np.ndarray, config: RegistrationCo
 def visible_points(entry, view: ObjectView, T_world_object: np.ndarray,
                    config: RegistrationConfig = RegistrationConfig()) -> np.ndarray:
     """[P, 3] world points of the entry that the camera should see and can observe (module rule)."""
-    import open3d as o3d
-
     R, t = T_world_object[:3, :3], T_world_object[:3, 3]
     points = entry.points @ R.T + t
     normals = entry.normals @ R.T

@@ -27,7 +27,6 @@ def hashed_uniform(seed, step, obj, ray, draw):
 def build_sampler(samples_per_ray: int, dtype=ti.f32):
     """Compile-time constants: samples per ray and the float type of the outputs."""
     S = samples_per_ray
-    vec3 = ti.types.vector(3, dtype)
 
     @ti.kernel
     def sample_rays(

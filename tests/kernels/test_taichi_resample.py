@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from kernels.reference.init import GRID_INIT_BOUND, fresh_grid_values
+from kernels.reference.init import fresh_grid_values
 from kernels.reference.resample import (interpolate_level_at_indices, GRID_CHANNELS, MOMENT_CHANNELS, encode_grid, level_vertex_indices,
                                         resample_level, resample_object, trilinear_sample_level)
 from kernels.spec import ModelSpec
