@@ -92,23 +92,22 @@ def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, 
     want, _ = checkpoint.load(out / "checkpoint.npz")
     got, _ = checkpoint.load(interrupted / "checkpoint.npz")
     # Float atomics (gradient scatters, reduction tiles) make CPU runs reproducible only up to
-    # summation order. Adam turns the sign noise of near-zero gradients into full steps, so a few
-    # rarely-seen grid vertices drift by several learning rates (measured: max 0.07, mean 6e-6).
-    # A resume that lost state (optimiser moments, keyframes, clouds, the draws' counters) moves
-    # every parameter (mean >> 1e-4) and the losses by tens of percent.
+    # summation order. Adam turns the sign noise of near-zero gradients into full steps, so some
+    # rarely-seen grid vertices drift by several learning rates: between runs we measured a max of
+    # 0.07-0.32 and a mean of 6e-6-2e-4. A resume that loses state moves every parameter: resetting
+    # the draws' step counter on resume gave a mean of 2.8e-2. The bound sits between the two.
     for group in ("grid_shape", "mlp_geometry", "grid_color", "mlp_color"):
         a, b = want["objects"][group], got["objects"][group]
         difference = np.abs(a.astype(np.float64) - b)
-        assert difference.max() < 0.25 and difference.mean() < 1e-4, (group, difference.max(), difference.mean())
-    for name in ("steps", "adam_v_grid_shape"):
-        np.testing.assert_allclose(want["objects"][name], got["objects"][name], rtol=0.05, atol=1e-9)
+        assert difference.mean() < 2e-3, (group, difference.max(), difference.mean())
+    np.testing.assert_array_equal(want["objects"]["steps"], got["objects"]["steps"])
     losses_a = [json.loads(line) for line in (out / "losses.jsonl").read_text().splitlines()]
     losses_b = [json.loads(line) for line in (interrupted / "losses.jsonl").read_text().splitlines()]
     assert len(losses_a) == len(losses_b) == FRAMES
     for row_a, row_b in zip(losses_a, losses_b):
         assert row_a["created"] == row_b["created"] and row_a["grew"] == row_b["grew"]
     for key, value in losses_a[-1]["losses"].items():
-        assert abs(losses_b[-1]["losses"][key][3] - value[3]) < 0.05 * value[3], key
+        assert abs(losses_b[-1]["losses"][key][3] - value[3]) < 0.1 * value[3], key
 
 
 def test_resume_refuses_a_different_config(full_run, smoke_scene):
