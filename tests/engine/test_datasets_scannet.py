@@ -7,6 +7,7 @@ import pytest
 
 from engine.camera import Intrinsics, resample_to_intrinsics
 from engine.datasets import DatasetError, detect_layout, open_sequence
+from tests.engine.test_datasets import random_pose
 
 DW, DH = 16, 12        # depth resolution
 CW, CH = 32, 24        # colour resolution (2x, like 1296x968 vs 640x480 only smaller)
@@ -14,14 +15,6 @@ DEPTH_K = Intrinsics(fx=14.0, fy=14.5, cx=7.5, cy=5.5, width=DW, height=DH)
 COLOR_K = Intrinsics(fx=29.0, fy=28.0, cx=15.0, cy=11.5, width=CW, height=CH)
 
 
-def random_pose(rng):
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] *= -1
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = q, rng.uniform(-3, 3, 3)
-    return T
 
 
 def save_matrix(path: Path, matrix: np.ndarray) -> None:
