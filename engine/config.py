@@ -1,4 +1,4 @@
-"""Config dataclasses of the mapper, one per component; defaults are the paper's settings.
+"""Config dataclasses of a run, one per component; defaults are the paper's settings.
 
 `MapperConfig` is the resolved config written next to every run as `config.json` and the only
 input later tools need. `load_config(path_or_dict)` merges a partial JSON over the defaults and
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import typing
 from pathlib import Path
@@ -83,6 +84,14 @@ class LossConfig:
     depth_variance_eps_m2: float = 1e-4
     """Added to the rendered depth variance before the square root of the depth loss, m^2."""
 
+    def kernel(self):
+        """These weights as the training kernels' runtime loss arguments."""
+        # Function-local: the kernel packages load Taichi/Warp, which reading a config must not.
+        from kernels.reference.losses import LossConfig as KernelLossWeights  # the kernels helper moves it
+
+        return KernelLossWeights(color_weight=self.color_weight, mask_weight=self.mask_weight,
+                                 depth_variance_epsilon=self.depth_variance_eps_m2)
+
 
 @dataclasses.dataclass
 class OptimConfig:
@@ -103,6 +112,13 @@ class OptimConfig:
     eps: float = 1e-8
     """Adam epsilon."""
 
+    def adamw(self):
+        """These settings as the AdamW kernel's hyper-parameters (one weight decay for both groups)."""
+        from kernels.taichi.adamw import AdamWConfig  # function-local: see LossConfig.kernel
+
+        return AdamWConfig(lr_grids=self.grid_lr, lr_mlps=self.mlp_lr, weight_decay_grids=self.weight_decay,
+                           weight_decay_mlps=self.weight_decay, beta1=self.beta1, beta2=self.beta2, eps=self.eps)
+
 
 @dataclasses.dataclass
 class ObjectConfig:
@@ -120,6 +136,34 @@ class ObjectConfig:
     """Stop optimising objects that are out of view and whose loss has converged."""
     pause_patience_frames: int = 20
     """Frames out of view with a stable loss before an object is paused."""
+    pause_loss_range_frac: float = 0.01
+    """The loss counts as stable when its range (max - min) over the patience window is at most
+    this fraction of its mean magnitude."""
+    cloud_max_voxels: int = 4096
+    """Most voxels of one object's cloud (memory per object is fixed by it); the voxel doubles for
+    an object whose cloud would exceed it."""
+    cloud_edge_window_px: int = 2
+    """Half-size of the window searched for nearer same-id pixels, pixels (0 = keep every pixel):
+    mask pixels at a depth edge often carry the depth of the surface behind."""
+    cloud_edge_jump_m: float = 0.05
+    """A masked pixel this much farther than a same-id pixel in its window is dropped, metres."""
+    cloud_min_frames: int = 2
+    """A voxel reaches the box only if seen in at least this many distinct frames."""
+    cloud_min_neighbours: int = 1
+    """A voxel reaches the box only if at least this many of its 26 neighbour voxels are occupied."""
+    cloud_min_component_frac: float = 0.5
+    """A voxel reaches the box only if its connected component has this fraction of the largest
+    component's voxels."""
+
+    def cloud(self):
+        """Settings of the objects' voxel clouds and boxes (kernels.warp.pointcloud)."""
+        from kernels.reference.pointcloud import ObjectCloudConfig  # function-local: see LossConfig.kernel
+
+        return ObjectCloudConfig(voxel_size=self.voxel_size_m, max_voxels=self.cloud_max_voxels,
+                                 min_mask_pixels=self.min_mask_pixels, edge_window=self.cloud_edge_window_px,
+                                 edge_jump=self.cloud_edge_jump_m, min_frames=self.cloud_min_frames,
+                                 min_neighbours=self.cloud_min_neighbours, box_margin=self.box_margin_frac,
+                                 min_component_fraction=self.cloud_min_component_frac)
 
 
 @dataclasses.dataclass
@@ -146,6 +190,11 @@ class BackgroundConfig:
     of its own in place of vMAP's shared trunk)."""
     rays: int = 9600
     """Rays per step of the background model."""
+    cloud_voxel_size_m: float = 0.05
+    """Voxel of the background's point cloud, metres (its box grows by the objects' rule from this
+    coarser, room-sized cloud; the other cloud settings are the objects')."""
+    cloud_max_voxels: int = 65536
+    """Most voxels of the background's cloud."""
 
     def spec(self, object_spec: ModelSpec) -> ModelSpec:
         """The background's ModelSpec: the objects' one with this config's encoding and sizes."""
@@ -155,6 +204,11 @@ class BackgroundConfig:
                                        color_hidden=tuple(self.mlp_color_hidden))
         return dataclasses.replace(object_spec, grid_levels=self.grid_levels,
                                    grid_base_resolution=self.grid_base_resolution)
+
+    def cloud(self, objects: ObjectConfig):
+        """Settings of the background's voxel cloud: the objects' with this coarser voxel and capacity."""
+        return dataclasses.replace(objects.cloud(), voxel_size=self.cloud_voxel_size_m,
+                                   max_voxels=self.cloud_max_voxels)
 
 
 @dataclasses.dataclass
@@ -201,6 +255,103 @@ class CheckpointConfig:
     """Write a checkpoint every n frames (0 = never)."""
 
 
+@dataclasses.dataclass(frozen=True)
+class DescriptorConfig:
+    """Handcrafted retrieval descriptor (engine.library.descriptor); any change changes
+    `descriptor_kind`, so stored entries of another configuration are never compared with new queries."""
+
+    crop_size: int = 64
+    """Side of the square crop the object is resized to, pixels."""
+    crop_margin: float = 0.1
+    """Margin added on each side of the mask's bounding square, fraction of its side."""
+    background: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    """RGB in [0, 1] that replaces every pixel outside the mask."""
+    min_mask_pixels: int = 16
+    """Masks with fewer pixels are rejected (nothing to describe)."""
+    hue_bins: int = 12
+    """Circular hue bins of the colour histogram."""
+    saturation_bins: int = 3
+    """Saturation bins of the colour histogram."""
+    value_bins: int = 3
+    """Value (brightness) bins of the colour histogram."""
+    orientation_bins: int = 9
+    """Unsigned gradient-orientation bins over [0, 180) degrees."""
+    gradient_grid: int = 2
+    """The crop is split into gradient_grid x gradient_grid cells, each with its own orientation histogram."""
+    radial_bins: int = 8
+    """Bins of the centroid-distance distribution over [0, 2] RMS radii."""
+    colour_weight: float = 1.0
+    """Weight of the colour block before the final normalisation."""
+    gradient_weight: float = 0.5
+    """Weight of the gradient block."""
+    shape_weight: float = 0.5
+    """Weight of the mask-shape block."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RegistrationConfig:
+    """Registration and validation of a library entry against a view (engine.library.registration);
+    distances are in voxels of the entry's cloud."""
+
+    normal_radius_voxels: float = 2.5
+    """Radius of the normal estimation neighbourhood, voxels."""
+    normal_max_neighbours: int = 33
+    """Neighbours at most for a normal."""
+    feature_radius_voxels: float = 5.0
+    """Radius of the FPFH neighbourhood of new library clouds, voxels (registration uses the radius
+    stored with the entry)."""
+    max_neighbours: int = 100
+    """Neighbours at most for an FPFH feature."""
+    ransac_distance_voxels: float = 1.5
+    """RANSAC inlier distance, voxels."""
+    ransac_edge_length_ratio: float = 0.9
+    """RANSAC rejects a correspondence triple whose edge lengths in the two clouds differ by more
+    than this ratio (open3d's edge-length checker)."""
+    ransac_iterations: int = 50_000
+    """RANSAC iterations at most."""
+    ransac_confidence: float = 0.999
+    """RANSAC stops early at this confidence."""
+    ransac_restarts: int = 4
+    """RANSAC runs at most (seeds seed, seed + 1, ...), until one yields a validated pose whose
+    fractions reach `settled_score`: partial views of large objects (a table seen from close by)
+    often need a second or third draw."""
+    settled_score: float = 2.97
+    """fitness + in-mask + not-in-front (each <= 1) of a validated pose that needs no further
+    RANSAC draw (a mug validated at 2.93 with its handle 107 degrees off: keep drawing)."""
+    spin_starts: int = 8
+    """ICP starts per RANSAC pose: the pose spun about the object-frame z axis (up, for meshes and for
+    gravity-aligned run frames) through the cloud centroid in equal steps; near-rotationally
+    symmetric objects (mugs, bottles) often leave RANSAC with the wrong yaw. 1 = RANSAC pose only."""
+    flip_starts: bool = True
+    """Also start ICP from each spin turned upside down (a half turn about object x): the visible
+    side of a cup or bowl fits both ways up, and only the reprojection check tells them apart."""
+    icp_distances_voxels: tuple[float, ...] = (2.0, 1.0, 0.5)
+    """Correspondence distances of successive point-to-plane ICP stages, voxels."""
+    icp_distance_voxels: float = 1.5
+    """Correspondence distance of the validation fitness, voxels."""
+    icp_iterations: int = 60
+    """Point-to-plane ICP iterations at most."""
+    min_view_points: int = 30
+    """Fewer downsampled current-view points than this: no registration attempted."""
+    min_fitness: float = 0.8
+    """Fraction of current-view points within icp_distance of the entry cloud (paper: 0.8)."""
+    min_in_mask: float = 0.9
+    """Fraction of checked entry points that must reproject into the mask (paper: 90 %)."""
+    min_not_in_front: float = 0.9
+    """Fraction of checked entry points that must not lie in front of the measured depth (paper: 90 %)."""
+    depth_tolerance: float = 0.02
+    """Metres a point may lie in front of the measured depth (paper: 2 cm)."""
+    mask_window: int = 1
+    """Mask tolerance of the reprojection check, pixels."""
+    min_checked_points: int = 30
+    """Fewer visible, observable entry points than this: validation fails (no evidence)."""
+    hidden_point_radius_factor: float = 100.0
+    """Hidden point removal radius = this x the distance from the camera to the farthest point."""
+    seed: int = 0
+    """Seed of open3d's RANSAC. Poses then repeat up to the last bits (~1e-16 measured): open3d's
+    parallel reductions do not fix their summation order."""
+
+
 @dataclasses.dataclass
 class PriorConfig:
     """Object priors from a library (paper §3.2): retrieval, registration, initialisation, synthesis."""
@@ -243,11 +394,54 @@ class PriorConfig:
     """Fraction of an initialised object's keyframes per step drawn from its synthetic ones."""
     synthesis_min_opacity: float = 0.5
     """A synthetic pixel belongs to the object where the rendered opacity reaches this."""
+    descriptor: DescriptorConfig = dataclasses.field(default_factory=DescriptorConfig)
+    """Retrieval descriptor of the object crops ('auto' mode); it must be the one the library's
+    entries were described with (entries of another descriptor kind are skipped)."""
+    registration: RegistrationConfig = dataclasses.field(default_factory=RegistrationConfig)
+    """Registration and validation of retrieved entries ('auto' mode)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TSDFConfig:
+    """The object-level TSDF baseline (method 'tsdf', engine.baselines.tsdf)."""
+
+    object_voxel_m: float = 0.005
+    """Object voxel size, metres (paper: 5 mm object grids)."""
+    object_sdf_trunc_m: float = 0.02
+    """Object truncation distance, metres (4 voxels: thin parts survive, depth noise is averaged)."""
+    background_voxel_m: float = 0.02
+    """Background voxel size, metres (coarser: the background is not what the metrics target)."""
+    background_sdf_trunc_m: float = 0.08
+    """Background truncation distance, metres (4 voxels)."""
+    depth_max_m: float = 6.0
+    """Depth beyond this is ignored, metres (ScanNet depth is unreliable past ~6 m)."""
+    box_margin_m: float = 0.02
+    """Margin added to each known object box on every side, metres."""
+    integrate_background: bool = True
+    """Also fuse the background volume (scene.ply)."""
+    block_resolution: int = 8
+    """Voxels per block side of the voxel-block grids."""
+    min_weight: float = 0.5
+    """Marching cubes runs on voxels observed with at least this weight (0.5: seen once; Open3D's
+    default 3 would drop parts seen in fewer than 3 frames; no other mesh post-processing)."""
+    device: str = "CPU:0"
+    """Open3D device of the volumes ('CPU:0' or 'CUDA:0')."""
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if field.type in ("float", float) and not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"TSDFConfig.{field.name} must be a finite non-negative number, got {value!r}")
+        for name in ("object_voxel_m", "object_sdf_trunc_m", "background_voxel_m", "background_sdf_trunc_m",
+                     "depth_max_m"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"TSDFConfig.{name} must be positive, got {getattr(self, name)}")
 
 
 @dataclasses.dataclass
 class MapperConfig:
-    """Everything a run needs besides its input; saved as the run's config.json."""
+    """Everything a run needs besides its input, for every method (`tsdf` is the TSDF baseline's
+    section, the rest the neural mapper's); saved as the run's config.json."""
 
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
     sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
@@ -260,6 +454,7 @@ class MapperConfig:
     meshing: MeshingConfig = dataclasses.field(default_factory=MeshingConfig)
     checkpoint: CheckpointConfig = dataclasses.field(default_factory=CheckpointConfig)
     priors: PriorConfig = dataclasses.field(default_factory=PriorConfig)
+    tsdf: TSDFConfig = dataclasses.field(default_factory=TSDFConfig)
     seed: int = 0
     """Seed of every random draw of the run."""
     backend: str = "cpu"
@@ -309,7 +504,10 @@ def _merge(cls, base, overrides: dict[str, Any], where: str):
             values[key] = _merge(type(current), current, value, f"{where}.{key}")
         else:
             values[key] = _coerce(hints[key], value, f"{where}.{key}")
-    return dataclasses.replace(base, **values)
+    try:
+        return dataclasses.replace(base, **values)
+    except ValueError as error:  # a section's own checks (__post_init__)
+        raise ConfigError(f"{where}: {error}") from None
 
 
 def _coerce(hint, value, where: str):
@@ -317,7 +515,12 @@ def _coerce(hint, value, where: str):
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return tuple(int(v) for v in value)
+        items = typing.get_args(hint)
+        if len(items) == 2 and items[1] is Ellipsis:
+            items = (items[0],) * len(value)
+        elif len(items) != len(value):
+            raise ConfigError(f"{where}: expected a list of {len(items)} values, got {value!r}")
+        return tuple(_coerce(item, v, f"{where}[{i}]") for i, (item, v) in enumerate(zip(items, value)))
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true/false, got {value!r}")
@@ -376,6 +579,11 @@ def validate(config: MapperConfig) -> None:
         "objects.min_mask_pixels": config.objects.min_mask_pixels,
         "objects.voxel_size_m": config.objects.voxel_size_m,
         "meshing.voxel_size_m": config.meshing.voxel_size_m,
+        "objects.cloud_max_voxels": config.objects.cloud_max_voxels,
+        "objects.cloud_edge_jump_m": config.objects.cloud_edge_jump_m,
+        "objects.cloud_min_frames": config.objects.cloud_min_frames,
+        "background.cloud_voxel_size_m": config.background.cloud_voxel_size_m,
+        "background.cloud_max_voxels": config.background.cloud_max_voxels,
     }
     background = config.background
     if background.model not in BACKGROUND_MODELS:
@@ -402,3 +610,19 @@ def validate(config: MapperConfig) -> None:
         raise ConfigError(f"priors.retry_pixel_factor: must exceed 1, got {priors.retry_pixel_factor}")
     if not 0.0 <= priors.synthesis_fraction < 1.0:
         raise ConfigError(f"priors.synthesis_fraction: must be in [0, 1), got {priors.synthesis_fraction}")
+    fractions = {"objects.pause_loss_range_frac": (config.objects.pause_loss_range_frac, math.inf),
+                 "objects.cloud_min_component_frac": (config.objects.cloud_min_component_frac, 1.0),
+                 "objects.cloud_edge_window_px": (config.objects.cloud_edge_window_px, math.inf),
+                 "objects.cloud_min_neighbours": (config.objects.cloud_min_neighbours, 26)}
+    registration = priors.registration
+    for name in ("min_fitness", "min_in_mask", "min_not_in_front", "ransac_confidence"):
+        fractions[f"priors.registration.{name}"] = (getattr(registration, name), 1.0)
+    for name, (value, upper) in fractions.items():
+        if not 0.0 <= value <= upper:
+            raise ConfigError(f"{name}: must be in [0, {upper:g}], got {value}")
+    for name in ("ransac_restarts", "ransac_iterations", "icp_iterations", "normal_max_neighbours", "max_neighbours"):
+        if getattr(registration, name) < 1:
+            raise ConfigError(f"priors.registration.{name}: must be at least 1, got {getattr(registration, name)}")
+    if not registration.icp_distances_voxels or min(registration.icp_distances_voxels) <= 0:
+        raise ConfigError(f"priors.registration.icp_distances_voxels: must be positive distances, got "
+                          f"{list(registration.icp_distances_voxels)}")

@@ -12,70 +12,34 @@ Per frame (paper §3.1 and supplementary):
 The background (instance 0) is a second model (a larger grid, or vMAP's positional-encoding MLP:
 `background.model`) with its own keyframe rate and ray budget, trained by the same kernels.
 """
-import dataclasses
 import time
 
 import numpy as np
-import taichi as ti
 
 from engine.config import MapperConfig
 from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
+from engine.library.store import LibraryError
 from engine.meshing import extract_mesh
+from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.objects import ObjectRecord
 from engine.preprocess import clean_frame
-from kernels.reference.losses import LossConfig as KernelLossConfig
-from kernels.reference.pointcloud import ObjectCloudConfig
-from kernels.spec import ModelSpec
-from kernels.taichi.adamw import AdamWConfig, adamw_step
-from kernels.taichi.neural_field import build_kernels
-from kernels.taichi.params import ObjectModels
+from engine.priors import ObjectPriors, load_entries
+from engine.training import ModelGroup, RayDraw, sync
 from kernels.taichi.resample import resample_grids
-from kernels.taichi.sampler import RayBatch, build_sampler
 from kernels.warp.pointcloud import ObjectClouds
 
 BACKGROUND_ID = 0
-PHASES = ("data", "warp", "optimisation", "meshing")
-
-
-def _sync() -> None:
-    ti.sync()
-
-
-@dataclasses.dataclass
-class StepReport:
-    frame_index: int
-    timings_ms: dict
-    """Wall time per phase (data, warp, optimisation), synchronised with the device."""
-    losses: dict
-    """instance id -> (depth, colour, mask, total) loss terms of the frame's last step."""
-    created: list
-    grew: list
-    skipped: dict
-    """instance id -> mask pixels of objects seen below `min_mask_pixels` this frame."""
-    priors: list = dataclasses.field(default_factory=list)
-    """PriorMatch of each retrieval + registration attempted this frame."""
-
-
-class ModelGroup:
-    """One kind of model (objects, or the background) with its kernels, rays and optimiser."""
-
-    def __init__(self, spec: ModelSpec, dtype, rays: int, capacity: int):
-        self.spec = spec
-        self.dtype = dtype
-        self.rays = rays
-        self.models = ObjectModels(spec, dtype, capacity=capacity)
-        self.kernels = build_kernels(spec, dtype)
-        self.sampler = build_sampler(spec.samples_per_ray, dtype)
-        self._batches: dict[int, RayBatch] = {}
-
-    def batch(self, count: int) -> RayBatch:
-        if count not in self._batches:
-            self._batches[count] = RayBatch(count, self.rays, self.spec.samples_per_ray, self.dtype)
-        return self._batches[count]
+INITIAL_OBJECT_CAPACITY = 8
+"""Object model rows allocated up front (grown on demand)."""
+FRESH_VERTEX_SALT, PRIOR_RESAMPLE_SALT = 1, 2
+"""Salts of `Mapper._frame_seed`: new grid vertices of a grown box, of a prior resampled into its box."""
 
 
 class Mapper:
-    """Online mapper over a batched state of all objects; see the module docstring."""
+    """Online mapper over a batched state of all objects; see the module docstring. Implements the
+    method protocol of `engine.methods.base` (method 'ours')."""
+
+    capabilities = Capabilities(resume=True, mesh_snapshots=True)
 
     def __init__(self, config: MapperConfig, intrinsics, height: int, width: int, warp_device: str = "cpu",
                  class_names: dict | None = None, ground_truth=None, library_entries: list | None = None):
@@ -85,39 +49,31 @@ class Mapper:
         self.config = config
         self.intrinsics = intrinsics
         self.height, self.width = height, width
-        self.dtype = ti.f64 if config.dtype == "f64" else ti.f32
         sampling = config.sampling
         spec = config.model.spec(sampling.samples_per_ray)
-        self.objects_group = ModelGroup(spec, self.dtype, sampling.rays_per_object, capacity=8)
+        self.objects_group = ModelGroup(spec, config.dtype, sampling.rays_per_object,
+                                        capacity=INITIAL_OBJECT_CAPACITY)
         self.background_group = None
         if config.background.enabled:
             # A larger grid model, or vMAP's positional-encoding MLP (background.model).
-            self.background_group = ModelGroup(config.background.spec(spec), self.dtype, config.background.rays,
+            self.background_group = ModelGroup(config.background.spec(spec), config.dtype, config.background.rays,
                                                capacity=1)
-        cloud_config = ObjectCloudConfig(voxel_size=config.objects.voxel_size_m,
-                                         min_mask_pixels=config.objects.min_mask_pixels,
-                                         box_margin=config.objects.box_margin_frac)
-        self.clouds = ObjectClouds(cloud_config, device=warp_device)
+        self.clouds = ObjectClouds(config.objects.cloud(), device=warp_device)
         # The background reuses the object-cloud kernels: its pixels become "instance 1" of a
         # second, coarser cloud, so its box grows by the same rule.
-        self.background_clouds = ObjectClouds(dataclasses.replace(cloud_config, voxel_size=0.05, max_voxels=65536),
-                                              device=warp_device, initial_objects=1)
+        self.background_clouds = ObjectClouds(config.background.cloud(config.objects), device=warp_device,
+                                              initial_objects=1)
         self.store = FrameStore(height, width)
         self.keyframes = KeyframeBuffers(self.store, config.keyframes, seed=config.seed)
         self.records: dict[int, ObjectRecord] = {}
         self.background_record: ObjectRecord | None = None
         self.frames_seen = 0
         self.step_count = 0
-        self.kernel_loss = KernelLossConfig(color_weight=config.loss.color_weight, mask_weight=config.loss.mask_weight,
-                                            depth_variance_epsilon=config.loss.depth_variance_eps_m2)
-        optim = config.optim
-        self.adamw = AdamWConfig(lr_grids=optim.grid_lr, lr_mlps=optim.mlp_lr, weight_decay_grids=optim.weight_decay,
-                                 weight_decay_mlps=optim.weight_decay, beta1=optim.beta1, beta2=optim.beta2,
-                                 eps=optim.eps)
+        self.kernel_loss = config.loss.kernel()
+        self.adamw = config.optim.adamw()
+        self._skipped_reported: set[int] = set()
         self.priors = None
         if config.priors.library or library_entries is not None:
-            from engine.priors import ObjectPriors, load_entries
-
             entries = library_entries if library_entries is not None else load_entries(config.priors.library, spec)
             self.priors = ObjectPriors(config.priors, entries, intrinsics, class_names, ground_truth, warp_device)
             self.keyframes.synthetic_fraction = config.priors.synthesis_fraction if \
@@ -137,7 +93,7 @@ class Mapper:
         if records:
             resample_grids(group.models, [record.slot for record in records],
                            np.stack([record.world_to_cube() for record in records]),
-                           seed=self._frame_seed(frame_index, salt=1),
+                           seed=self._frame_seed(frame_index, salt=FRESH_VERTEX_SALT),
                            reinitialise=self.config.objects.reinitialise_on_growth)
 
     def _update_boxes(self, clouds: ObjectClouds, ids, group: ModelGroup, frame_index: int, background: bool):
@@ -215,7 +171,7 @@ class Mapper:
                 self.keyframes.add_synthetic(record.instance_id, slot, box)
         target = record.world_to_cube()
         if not np.allclose(target, entry_to_cube, atol=1e-9):
-            resample_grids(models, [record.slot], target[None], seed=self._frame_seed(frame_index, salt=2),
+            resample_grids(models, [record.slot], target[None], seed=self._frame_seed(frame_index, salt=PRIOR_RESAMPLE_SALT),
                            reinitialise=False)
         models.set_frozen(record.slot, grids=priors.freeze_grids, mlps=priors.freeze_mlps)
         record.loss_history = []
@@ -250,7 +206,7 @@ class Mapper:
         visible = [int(i) for i in report.counted if int(i) in self.records]
         for instance_id in visible:
             self.records[instance_id].last_seen_frame = frame_index
-        _sync()
+        sync()
         timings["warp"] = (time.perf_counter() - start) * 1e3
 
         matches = []
@@ -270,56 +226,52 @@ class Mapper:
             losses = self._optimise(frame_index, step)
             self.step_count += 1
         self._update_pauses(frame_index, visible, losses)
-        _sync()
+        sync()
         timings["optimisation"] = (time.perf_counter() - start) * 1e3
         self.frames_seen += 1
-        return StepReport(frame_index, timings, losses, created, grew, skipped, matches)
+        return StepReport(frame_index, timings, losses, created, grew, skipped, matches,
+                          self._messages(matches, skipped))
+
+    def _messages(self, matches: list, skipped: dict) -> list[str]:
+        """Log lines of a frame: every prior attempt; each too-small instance once per run (process)."""
+        lines = []
+        for match in matches:
+            outcome = f"initialised from {match.entry_name}" if match.success else match.reason
+            lines.append(f"object {match.instance_id}: {outcome} ({match.seconds:.1f} s)")
+        for instance_id, pixels in skipped.items():
+            if instance_id not in self._skipped_reported:
+                self._skipped_reported.add(instance_id)
+                lines.append(f"instance {instance_id} skipped: {pixels} mask pixels < "
+                             f"{self.config.objects.min_mask_pixels} (logged once per instance)")
+        return lines
 
     def _active_records(self) -> list[ObjectRecord]:
         return [record for record in sorted(self.records.values(), key=lambda r: r.slot) if not record.paused]
 
     def _optimise(self, frame_index: int, step: int) -> dict:
         # Host->device traffic per step is the keyframe schedule only (passed to the sampler, one
-        # transfer); slot/id lists and AdamW's active flags are device copies re-uploaded only when
-        # they change, and the losses are read once, after every group's launches are queued, so
-        # the host does not wait on the device inside the loop.
+        # transfer); the losses are read once, after every group's launches are queued, so the
+        # host does not wait on the device inside the loop (engine.training).
         jobs = []
         records = self._active_records()
         if records:
             jobs.append((self.objects_group, records))
         if self.background_group is not None and self.background_record is not None:
             jobs.append((self.background_group, [self.background_record]))
-        fx, fy, cx, cy = (float(self.intrinsics.fx), float(self.intrinsics.fy),
-                          float(self.intrinsics.cx), float(self.intrinsics.cy))
-        sigma = self.config.sampling.surface_band_m / 3.0
+        sampling = self.config.sampling
+        intrinsics = tuple(float(v) for v in (self.intrinsics.fx, self.intrinsics.fy, self.intrinsics.cx,
+                                              self.intrinsics.cy))
         pending = []
         for group, group_records in jobs:
             ids = [record.instance_id for record in group_records]
-            slots = np.array([record.slot for record in group_records], np.int32)
-            keyframe_slots, keyframe_boxes = self.keyframes.schedule(ids, self.config.sampling.keyframes_per_step,
-                                                                     frame_index, step)
-            batch = group.batch(len(ids))
-            models = group.models
-            slots_device = models.upload_cached("mapper_slots", slots, ti.i32)
-            ids_device = models.upload_cached("mapper_ids", np.array(ids, np.int32), ti.i32)
-            group.sampler(*self.store.arrays(), keyframe_slots, keyframe_boxes, ids_device, slots_device,
-                          models.world_to_cube, fx, fy, cx, cy, sigma, self.config.seed & 0xFFFFFFFF,
-                          self.step_count & 0xFFFFFFFF, self.config.sampling.near_limit_m, *batch.arrays())
-            terms = group.kernels.train_step(
-                models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color, models.world_to_cube,
-                models.grad_grid_shape, models.grad_grid_color, models.grad_mlp_geometry, models.grad_mlp_color,
-                slots_device, *batch.arrays(), config=self.kernel_loss)
-            active = np.zeros(models.capacity, np.int32)
-            active[slots] = (keyframe_slots[:, 0] >= 0).astype(np.int32)
-            adamw_step(models, models.upload_cached("mapper_active", active, ti.i32), self.adamw)
+            keyframe_slots, keyframe_boxes = self.keyframes.schedule(ids, sampling.keyframes_per_step, frame_index,
+                                                                     step)
+            draw = RayDraw(self.store.arrays(), keyframe_slots, keyframe_boxes, intrinsics,
+                           sampling.surface_band_m / 3.0, self.config.seed, self.step_count, sampling.near_limit_m)
+            losses = group.step([record.slot for record in group_records], ids, self.kernel_loss, self.adamw, draw)
             if step == self.config.optim.steps_per_frame - 1:
-                pending.append((ids, terms))
-        losses = {}
-        for ids, terms in pending:
-            values = terms.to_numpy()
-            for row, instance_id in enumerate(ids):
-                losses[instance_id] = tuple(float(v) for v in values[row])
-        return losses
+                pending.append(losses)
+        return {instance_id: terms for losses in pending for instance_id, terms in losses.by_id().items()}
 
     def _update_pauses(self, frame_index: int, visible: list, losses: dict) -> None:
         objects = self.config.objects
@@ -334,8 +286,8 @@ class Mapper:
             history = record.loss_history
             unseen = frame_index - record.last_seen_frame
             if unseen >= objects.pause_patience_frames and len(history) >= objects.pause_patience_frames:
-                # Converged: the loss no longer moves by more than 1 % over the patience window.
-                if max(history) - min(history) <= 0.01 * max(abs(np.mean(history)), 1e-12):
+                # Converged: the loss no longer moves over the patience window.
+                if max(history) - min(history) <= objects.pause_loss_range_frac * max(abs(np.mean(history)), 1e-12):
                     record.paused = True
 
     # ------------------------------------------------------------------ queries
@@ -382,8 +334,8 @@ class Mapper:
         if self.priors is not None:
             self.priors.load_state(header.get("priors", {}))
 
-    # ------------------------------------------------------------------ meshes
-    def extract_meshes(self, warp_device: str = "cpu") -> dict:
+    # ------------------------------------------------------------------ meshes and reports
+    def meshes(self, warp_device: str = "cpu") -> dict:
         """instance id -> coloured world-frame mesh (None where a model holds no surface yet)."""
         meshing = self.config.meshing
         meshes = {}
@@ -392,9 +344,27 @@ class Mapper:
                                                meshing.max_lattice_side, warp_device)
         return meshes
 
-    def extract_background_mesh(self, warp_device: str = "cpu"):
+    def background_mesh(self, warp_device: str = "cpu"):
+        """The background model's world-frame mesh (None when disabled or without a surface yet)."""
         if self.background_group is None or self.background_record is None:
             return None
         meshing = self.config.meshing
         return extract_mesh(self.background_group, 0, meshing.background_voxel_size_m,
                             meshing.background_max_lattice_side, warp_device)
+
+    def report(self) -> dict:
+        """priors.json (with a library): per object, retrieval/registration attempts and the entry used."""
+        return {} if self.priors is None else {"priors.json": self.priors.report()}
+
+
+def create(config: MapperConfig, sequence, warp_device: str = "cpu") -> Mapper:
+    """The mapper of method 'ours' for an `engine.datasets` sequence."""
+    try:
+        return Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
+                      warp_device=warp_device, class_names=sequence.class_names, ground_truth=sequence.objects)
+    except LibraryError as error:
+        raise MethodError(f"object priors: {error}") from None
+
+
+register_method("ours", create, capabilities=Mapper.capabilities,
+                description="neural object models, all trained at once (the paper's method)")

@@ -27,6 +27,7 @@ import warnings
 import numpy as np
 
 from engine.camera import nearest_rigid, project
+from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, PriorMatch
 from engine.library.store import LibraryError
 
@@ -72,8 +73,7 @@ class ObjectPriors:
 
     def __init__(self, config, entries: list, intrinsics, class_names: dict | None = None,
                  ground_truth=None, warp_device: str = "cpu"):
-        from engine.library.registration import RegistrationConfig
-
+        """config: `engine.config.PriorConfig` (its descriptor and registration sections drive 'auto' mode)."""
         self.config = config
         self.entries = {entry.name: entry for entry in entries}
         self.intrinsics = intrinsics
@@ -84,7 +84,8 @@ class ObjectPriors:
                                    "this dataset has none")
             self.matcher = GroundTruthMatcher(entries, ground_truth)
         else:
-            self.matcher = AutoMatcher(entries, config, RegistrationConfig(device=warp_device))
+            self.matcher = AutoMatcher(entries, config, config.registration, HandcraftedDescriptor(config.descriptor),
+                                       device=warp_device)
         self.status: dict[int, PriorStatus] = {}
         self.queue: list[int] = []
 

@@ -1,5 +1,9 @@
 """One reconstruction run: a sequence in, a run folder out (the logic behind tools/reconstruct.py).
 
+Any registered method (engine.methods.base: 'ours', 'tsdf', ...) runs through the method protocol;
+what a method can do beyond stepping and meshing (resume, mesh snapshots) is read from its
+capabilities, never from its name.
+
 Run folder:
   config.json            resolved config (mapper settings, dataset, method, seed) — the only input
                          later tools need
@@ -8,10 +12,10 @@ Run folder:
   background.ply         the background model's mesh alone (instance 0; ours, when it holds a surface)
   timings.json           per-frame milliseconds by phase (data, warp, optimisation, meshing) and means
   losses.jsonl           per frame: loss terms (depth, colour, mask, total) of every object
-  checkpoint.npz         latest mapper state (ours only), for --resume
+  checkpoint.npz         latest method state (methods that resume: ours), for --resume
   priors.json            with a library (priors.library): per object, retrieval/registration
-                         attempts and the entry it was initialised from
-  meshes_frame_<i>/      intermediate meshes when meshing.every_n_frames > 0
+                         attempts and the entry it was initialised from (method report)
+  meshes_frame_<i>/      intermediate meshes when meshing.every_n_frames > 0 (methods with snapshots)
 """
 import dataclasses
 import json
@@ -28,8 +32,7 @@ from engine.backend import select
 from engine.config import MapperConfig, to_dict
 from engine.datasets import open_sequence
 from engine.meshing import scene_mesh
-
-METHODS = ("ours", "tsdf")
+from engine.methods.base import METHODS, MethodError, method_info  # noqa: F401 - METHODS: the CLI's choices
 
 
 class RunError(RuntimeError):
@@ -73,8 +76,14 @@ def _summary(per_frame: list[dict]) -> dict:
 def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours", frames: int | None = None,
                 resume: bool = False, layout: str = "auto", intrinsics=None, progress: bool = True,
                 log=print) -> RunResult:
-    if method not in METHODS:
-        raise RunError(f"--method must be one of {METHODS}, got {method!r}")
+    """Run `method` (a registered name, engine.methods.base) over the first `frames` frames of
+    `dataset` into the run folder `out_dir` (module docstring); `resume` continues an interrupted
+    run of a method that checkpoints. RunError when the run cannot start or resume as asked."""
+    try:
+        info = method_info(method)
+    except MethodError as error:
+        raise RunError(str(error)) from None
+    capabilities = info.capabilities
     out_dir = Path(out_dir)
     sequence = open_sequence(dataset, layout=layout, intrinsics=intrinsics)
     total = len(sequence) if frames is None else min(int(frames), len(sequence))
@@ -83,8 +92,8 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     resolved = _resolved(config, sequence, method, total, sequence.layout)
     checkpoint_path = out_dir / "checkpoint.npz"
     if resume:
-        if method != "ours":
-            raise RunError("--resume is only supported for --method ours (TSDF runs take seconds; rerun them)")
+        if not capabilities.resume:
+            raise RunError(f"--resume is not supported by --method {method} ({capabilities.no_resume_reason})")
         saved_config = out_dir / "config.json"
         if not saved_config.exists() or not checkpoint_path.exists():
             raise RunError(f"{out_dir}: nothing to resume (need config.json and checkpoint.npz)")
@@ -97,92 +106,73 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
         _remove_previous_outputs(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "config.json", resolved)
-
-    if method == "ours":
-        from engine.library.store import LibraryError
-        from engine.mapper import Mapper
-        try:
-            mapper = Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
-                            warp_device=backend.warp_device, class_names=sequence.class_names,
-                            ground_truth=sequence.objects)
-        except LibraryError as error:
-            raise RunError(f"object priors: {error}") from None
-    else:
-        from engine.baselines.tsdf import TSDFConfig, TSDFObjectMapper, gt_object_boxes
-        if not sequence.objects:
-            raise RunError(f"{sequence.path}: the TSDF baseline needs object extents known in advance "
-                           f"(scene.json objects with GT meshes), as in the paper's baseline")
-        mapper = TSDFObjectMapper(TSDFConfig(), gt_object_boxes(sequence.objects),
-                                  background_classes=sequence.background_classes)
+    try:
+        mapper = info.create(config, sequence, backend.warp_device)
+    except MethodError as error:
+        raise RunError(str(error)) from None
 
     per_frame: list[dict] = []
     loss_log: list[dict] = []
-    start_frame = 0
     if resume:
         arrays, header = checkpoints.load(checkpoint_path)
         mapper.load_state_dict(arrays, header["mapper"])
         per_frame, loss_log = header["timings"], header["losses"]
-        start_frame = mapper.frames_seen
-        log(f"resuming {out_dir} at frame {start_frame}")
+        log(f"resuming {out_dir} at frame {len(per_frame)}")
+    start_frame = len(per_frame)  # one row per frame taken, saved with the method's state
 
     def save_checkpoint():
         arrays, header = mapper.state_dict()
         checkpoints.save(checkpoint_path, arrays, {"mapper": header, "timings": per_frame, "losses": loss_log})
+        write_losses()
+
+    def write_losses():
         write_text(out_dir / "losses.jsonl", "".join(json.dumps(row) + "\n" for row in loss_log))
 
-    skipped_logged: set[int] = set()
     run_start = time.perf_counter()
     with _progress(total, progress) as bar:
         task = bar.add_task("frames", total=total, completed=start_frame, rate=0.0)
         for index in range(start_frame, total):
             load_start = time.perf_counter()
             frame = sequence[index]
-            load_ms = (time.perf_counter() - load_start) * 1e3
-            if method == "ours":
-                report = mapper.step(frame)
-                timings = dict(report.timings_ms)
-                timings["data"] += load_ms
-                loss_log.append({"frame": index, "losses": {str(k): v for k, v in report.losses.items()},
-                                 "created": report.created, "grew": report.grew,
-                                 "skipped": {str(k): v for k, v in report.skipped.items()},
-                                 "priors": [match.to_json() for match in report.priors]})
-                for match in report.priors:
-                    outcome = f"initialised from {match.entry_name}" if match.success else match.reason
-                    log(f"frame {index}: object {match.instance_id}: {outcome} ({match.seconds:.1f} s)")
-                for instance_id, pixels in report.skipped.items():
-                    if instance_id not in skipped_logged:
-                        skipped_logged.add(instance_id)
-                        log(f"frame {index}: instance {instance_id} skipped: {pixels} mask pixels < "
-                            f"{config.objects.min_mask_pixels} (logged once per instance)")
-            else:
-                fused_s = mapper.step(frame)
-                timings = {"data": load_ms, "fusion": float(fused_s) * 1e3}
+            timings = {"data": (time.perf_counter() - load_start) * 1e3}
+            report = mapper.step(frame)
+            for phase, milliseconds in report.timings_ms.items():
+                timings[phase] = timings.get(phase, 0.0) + milliseconds
+            row = report.log_row()
+            if row is not None:
+                loss_log.append({"frame": index, **row})
+            for message in report.messages:
+                log(f"frame {index}: {message}")
             timings["frame"] = index
-            meshing_every = config.meshing.every_n_frames
-            if method == "ours" and meshing_every and (index + 1) % meshing_every == 0 and index + 1 < total:
+            if capabilities.mesh_snapshots and _due(config.meshing.every_n_frames, index, total):
                 mesh_start = time.perf_counter()
                 _write_meshes(out_dir / f"meshes_frame_{index + 1}", mapper, backend.warp_device, write_scene=False)
                 timings["meshing"] = (time.perf_counter() - mesh_start) * 1e3
             per_frame.append(timings)
-            every = config.checkpoint.every_n_frames
-            if method == "ours" and every and (index + 1) % every == 0 and index + 1 < total:
+            if capabilities.resume and _due(config.checkpoint.every_n_frames, index, total):
                 save_checkpoint()
             done = index + 1 - start_frame
             bar.update(task, completed=index + 1, rate=done / max(time.perf_counter() - run_start, 1e-9))
 
     mesh_start = time.perf_counter()
-    meshes = _write_meshes(out_dir, mapper, backend.warp_device, method=method)
+    meshes = _write_meshes(out_dir, mapper, backend.warp_device)
     final_meshing_ms = (time.perf_counter() - mesh_start) * 1e3
-    if method == "ours":
+    if capabilities.resume:
         save_checkpoint()
-        if mapper.priors is not None:
-            write_json(out_dir / "priors.json", mapper.priors.report())
     else:
-        write_text(out_dir / "losses.jsonl", "")
+        write_losses()
+    for name, content in mapper.report().items():
+        write_json(out_dir / name, content)
     timings = {"per_frame": per_frame, "mean": _summary(per_frame), "final_meshing_ms": final_meshing_ms,
                "frames": total, "method": method, "backend": config.backend}
     write_json(out_dir / "timings.json", timings)
     return RunResult(out_dir, total, meshes, timings)
+
+
+def _due(every: int, index: int, total: int) -> bool:
+    """Whether a periodic output (every `every` frames, 0 = never) is due after frame `index`; the
+    last frame's is the run's final output."""
+    return bool(every) and (index + 1) % every == 0 and index + 1 < total
 
 
 def _remove_previous_outputs(out_dir: Path) -> None:
@@ -197,14 +187,10 @@ def _remove_previous_outputs(out_dir: Path) -> None:
             shutil.rmtree(folder)
 
 
-def _write_meshes(folder: Path, mapper, warp_device: str, method: str = "ours", write_scene: bool = True) -> dict:
-    if method == "ours":
-        meshes = mapper.extract_meshes(warp_device)
-        # Intermediate snapshots hold objects only: the room-sized background mesh is the slow part.
-        background = mapper.extract_background_mesh(warp_device) if write_scene else None
-    else:
-        meshes = mapper.meshes()
-        background = mapper.scene_mesh()
+def _write_meshes(folder: Path, mapper, warp_device: str, write_scene: bool = True) -> dict:
+    meshes = mapper.meshes(warp_device)
+    # Intermediate snapshots hold objects only: the room-sized background mesh is the slow part.
+    background = mapper.background_mesh(warp_device) if write_scene else None
     mesh_dir = folder / "meshes" if write_scene else folder
     for instance_id, mesh in meshes.items():
         if mesh is not None:

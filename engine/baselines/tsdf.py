@@ -16,51 +16,17 @@ synthetic frame with 14 k valid points gave 0 triangles where `UniformTSDFVolume
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Iterable, Mapping
 
 import numpy as np
 import trimesh
 
+from engine.camera import backproject
+from engine.config import MapperConfig, TSDFConfig
+from engine.methods.base import Capabilities, MethodError, StepReport, register_method
+
 Box = tuple[np.ndarray, np.ndarray]
-
-
-@dataclasses.dataclass(frozen=True)
-class TSDFConfig:
-    """Settings of the object-level TSDF baseline."""
-
-    object_voxel_m: float = 0.005
-    """Object voxel size, metres (paper: 5 mm object grids)."""
-    object_sdf_trunc_m: float = 0.02
-    """Object truncation distance, metres (4 voxels: thin parts survive, depth noise is averaged)."""
-    background_voxel_m: float = 0.02
-    """Background voxel size, metres (coarser: the background is not what the metrics target)."""
-    background_sdf_trunc_m: float = 0.08
-    """Background truncation distance, metres (4 voxels)."""
-    depth_max_m: float = 6.0
-    """Depth beyond this is ignored, metres (ScanNet depth is unreliable past ~6 m)."""
-    box_margin_m: float = 0.02
-    """Margin added to each known object box on every side, metres."""
-    integrate_background: bool = True
-    """Also fuse the background volume (scene.ply)."""
-    block_resolution: int = 8
-    """Voxels per block side of the voxel-block grids."""
-    min_weight: float = 0.5
-    """Marching cubes runs on voxels observed with at least this weight (0.5: seen once; Open3D's
-    default 3 would drop parts seen in fewer than 3 frames; no other mesh post-processing)."""
-    device: str = "CPU:0"
-    """Open3D device of the volumes ('CPU:0' or 'CUDA:0')."""
-
-    def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if field.type in ("float", float) and not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"TSDFConfig.{field.name} must be a finite non-negative number, got {value!r}")
-        for name in ("object_voxel_m", "object_sdf_trunc_m", "background_voxel_m", "background_sdf_trunc_m",
-                     "depth_max_m"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"TSDFConfig.{name} must be positive, got {getattr(self, name)}")
 
 
 def gt_object_boxes(objects: Iterable, margin_m: float = 0.0) -> dict[int, Box]:
@@ -78,11 +44,15 @@ def gt_object_boxes(objects: Iterable, margin_m: float = 0.0) -> dict[int, Box]:
 
 class TSDFObjectMapper:
     """Fuses frames into per-object TSDF volumes: `step(frame)` per frame, then `meshes()`.
+    Implements the method protocol of `engine.methods.base` (method 'tsdf'; no resume).
 
     `object_boxes`: known world boxes per instance id (without the margin, which `config` adds).
     An instance without a box is fused without cropping. `background_classes`: class ids whose
     pixels go to the background even when they carry an instance id (vMAP's Replica labels walls).
     """
+
+    capabilities = Capabilities(resume=False, mesh_snapshots=False,
+                                no_resume_reason="TSDF runs take seconds; rerun them")
 
     def __init__(self, config: TSDFConfig = TSDFConfig(), object_boxes: Mapping[int, Box] | None = None,
                  background_classes: Iterable[int] = ()):
@@ -115,8 +85,6 @@ class TSDFObjectMapper:
 
     def _box_mask(self, frame, instance_mask: np.ndarray, box: Box) -> np.ndarray:
         """`instance_mask` minus the pixels whose depth point lies outside `box`."""
-        from engine.camera import backproject
-
         valid = instance_mask & (frame.depth > 0)
         points = backproject(frame.depth, frame.intrinsics, frame.T_wc, valid)
         low, high = box
@@ -126,8 +94,9 @@ class TSDFObjectMapper:
         cropped[rows[inside], cols[inside]] = True
         return cropped
 
-    def step(self, frame) -> float:
-        """Fuse one `engine.datasets.Frame`; returns the seconds it took (also in `frame_times_s`)."""
+    def step(self, frame) -> StepReport:
+        """Fuse one `engine.datasets.Frame`; the report's "fusion" phase is its wall time (seconds in
+        `frame_times_s`)."""
         import open3d as o3d
         import open3d.core as o3c
 
@@ -167,7 +136,7 @@ class TSDFObjectMapper:
         elapsed = time.perf_counter() - started
         self.frame_times_s.append(elapsed)
         self.frames_integrated += 1
-        return elapsed
+        return StepReport(self.frames_integrated - 1, {"fusion": elapsed * 1e3})
 
     def _integrate(self, volume, voxel_m: float, trunc_m: float, color, depth: np.ndarray, intrinsic,
                    extrinsic) -> None:
@@ -198,9 +167,10 @@ class TSDFObjectMapper:
         colors = np.clip(np.asarray(mesh.vertex_colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
         return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors, process=False)
 
-    def meshes(self) -> dict[int, trimesh.Trimesh]:
+    def meshes(self, warp_device: str = "cpu") -> dict[int, trimesh.Trimesh]:
         """World-frame object meshes with vertex colours, cropped to the known boxes; objects whose
-        volume holds no surface are left out."""
+        volume holds no surface are left out. (Open3D meshes them on `config.device`; warp_device is
+        the protocol's and unused.)"""
         result = {}
         for instance_id, volume in sorted(self.volumes.items()):
             mesh = self._extract(volume)
@@ -213,9 +183,18 @@ class TSDFObjectMapper:
                 result[instance_id] = mesh
         return result
 
-    def scene_mesh(self) -> trimesh.Trimesh | None:
+    def background_mesh(self, warp_device: str = "cpu") -> trimesh.Trimesh | None:
         """The background mesh (world frame, vertex colours), or None when nothing was fused."""
         return None if self.background is None else self._extract(self.background)
+
+    def report(self) -> dict:
+        return {}
+
+    def state_dict(self) -> tuple[dict, dict]:
+        raise MethodError(f"the TSDF baseline does not checkpoint ({self.capabilities.no_resume_reason})")
+
+    def load_state_dict(self, arrays: dict, header: dict) -> None:
+        raise MethodError(f"the TSDF baseline does not resume ({self.capabilities.no_resume_reason})")
 
 
 def reconstruct_sequence(sequence, config: TSDFConfig = TSDFConfig(), *, known_extent: bool = True,
@@ -229,3 +208,16 @@ def reconstruct_sequence(sequence, config: TSDFConfig = TSDFConfig(), *, known_e
         if progress is not None:
             progress(frame)
     return mapper
+
+
+def create(config: MapperConfig, sequence, warp_device: str = "cpu") -> TSDFObjectMapper:
+    """The TSDF baseline of a run (settings: `config.tsdf`); object extents from the GT meshes."""
+    if not sequence.objects:
+        raise MethodError(f"{sequence.path}: the TSDF baseline needs object extents known in advance "
+                          f"(scene.json objects with GT meshes), as in the paper's baseline")
+    return TSDFObjectMapper(config.tsdf, gt_object_boxes(sequence.objects),
+                            background_classes=sequence.background_classes)
+
+
+register_method("tsdf", create, capabilities=TSDFObjectMapper.capabilities,
+                description="one Open3D TSDF volume per object (5 mm voxels), extents known in advance")

@@ -46,48 +46,44 @@ def main(argv) -> int:
     args = parse(argv)
     if args.objects < 1 or args.rays < 1 or args.repeats < 1:
         raise SystemExit("--objects, --rays and --repeats must be >= 1")
-    import taichi as ti
-
-    from kernels.taichi import runtime
-    runtime.init(args.backend)
+    from engine.backend import select
+    select(args.backend, warp=False)
+    from engine.config import MapperConfig
+    from engine.training import ModelGroup, sync
     from kernels.reference import synthetic_batch
-    from kernels.taichi.adamw import AdamWConfig, adamw_step
-    from kernels.taichi.neural_field import (LossConfig, as_ndarray, build_kernels, gradient_arrays,
-                                             param_arrays)
-    from kernels.taichi.params import ObjectModels
+    from kernels.taichi.neural_field import as_ndarray
 
     spec = ModelSpec()
-    dtype = ti.f32 if args.dtype == "f32" else ti.f64
     rng = np.random.default_rng(args.seed)
-    models = ObjectModels(spec, dtype, capacity=args.objects)
+    fused = {"default": None, "fused": True, "staged": False}[args.training]
+    group = ModelGroup(spec, args.dtype, args.rays, capacity=args.objects,
+                       kernel_options={"mlp_block": args.mlp_block, "fused_training": fused})
+    models, kernels = group.models, group.kernels
     slots = np.arange(args.objects)
     models.initialise(slots, seed=args.seed)
     host = synthetic_batch.random_params(spec, args.objects, rng)
     models.set_transforms(slots, host["world_to_cube"])
     rays = synthetic_batch.random_rays(spec, host, slots, args.rays, rng, padding_fraction=0.0)
-    device_rays = [as_ndarray(rays[name], dtype) for name in
-                   ("ray_origin", "ray_dir", "sample_t", "target_rgb", "target_depth", "target_mask", "ray_weight")]
-    slots_nd = as_ndarray(slots, ti.i32)
-    active = np.ones(args.objects, dtype=np.int32)
-    fused = {"default": None, "fused": True, "staged": False}[args.training]
-    kernels = build_kernels(spec, dtype, mlp_block=args.mlp_block, fused_training=fused)
-    config, adam = LossConfig(), AdamWConfig()
+    device_rays = tuple(as_ndarray(rays[name], group.dtype) for name in
+                        ("ray_origin", "ray_dir", "sample_t", "target_rgb", "target_depth", "target_mask",
+                         "ray_weight"))
+    defaults = MapperConfig()  # the paper's loss weights and AdamW settings
+    loss, adamw = defaults.loss.kernel(), defaults.optim.adamw()
 
     def step():
-        kernels.train_step(*param_arrays(models), *gradient_arrays(models), slots_nd, *device_rays, config)
-        adamw_step(models, active, adam)
+        group.step(slots, slots + 1, loss, adamw, rays=device_rays)
 
     start = time.perf_counter()
     step()
-    ti.sync()
+    sync()
     first = time.perf_counter() - start
     step()
-    ti.sync()
+    sync()
     times = []
     for _ in range(args.repeats):
         start = time.perf_counter()
         step()
-        ti.sync()
+        sync()
         times.append(time.perf_counter() - start)
     median = float(np.median(times))
     samples = args.objects * args.rays * spec.samples_per_ray
@@ -104,5 +100,7 @@ def main(argv) -> int:
     print(f"fp32 floor at {FP32_FLOOR_FLOPS / 1e12:.0f} TFLOP/s: {floor * 1e3:.3f} ms per step; "
           f"ratio to floor: {median / floor:.1f}x")
     if os.environ.get("PRIORMAP_TAICHI_PROFILE") == "1":
+        import taichi as ti  # the profiler is Taichi's own
+
         ti.profiler.print_kernel_profiler_info("count")
     return 0

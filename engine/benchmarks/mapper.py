@@ -104,7 +104,7 @@ HOST_CALLS = (
     ("optimisation: FrameStore.add", "engine.keyframes", "FrameStore.add"),
     ("optimisation: KeyframeBuffers.schedule", "engine.keyframes", "KeyframeBuffers.schedule"),
     ("optimisation: train_step", "kernels.taichi.neural_field", "NeuralFieldKernels.train_step"),
-    ("optimisation: adamw_step", "engine.mapper", "adamw_step"),
+    ("optimisation: adamw_step", "engine.training", "adamw_step"),
 )
 
 

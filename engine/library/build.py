@@ -87,7 +87,7 @@ def cloud_from_views(views: Sequence[RenderedView], voxel_size: float,
         if len(cloud.points) < 3:
             continue
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-            radius=config.normal_radius_voxels * voxel_size, max_nn=config.max_neighbours // 3))
+            radius=config.normal_radius_voxels * voxel_size, max_nn=config.normal_max_neighbours))
         cloud.orient_normals_towards_camera_location(view.T_wc[:3, 3])
         points.append(np.asarray(cloud.points))
         normals.append(np.asarray(cloud.normals))

@@ -27,6 +27,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from engine.config import DescriptorConfig
 from engine.library.store import LibraryEntry, as_entries
 
 DEFAULT_THRESHOLD = 0.85
@@ -42,39 +43,6 @@ left to registration validation, the second filter. 0.90 would lose 5.6 % of tru
 
 class DescriptorUnavailable(RuntimeError):
     """The requested descriptor backend cannot run here (missing package or weights)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class DescriptorConfig:
-    """Handcrafted descriptor settings; any change changes `descriptor_kind`, so stored entries of
-    another configuration are never compared with new queries."""
-
-    crop_size: int = 64
-    """Side of the square crop the object is resized to, pixels."""
-    crop_margin: float = 0.1
-    """Margin added on each side of the mask's bounding square, fraction of its side."""
-    background: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    """RGB in [0, 1] that replaces every pixel outside the mask."""
-    min_mask_pixels: int = 16
-    """Masks with fewer pixels are rejected (nothing to describe)."""
-    hue_bins: int = 12
-    """Circular hue bins of the colour histogram."""
-    saturation_bins: int = 3
-    """Saturation bins of the colour histogram."""
-    value_bins: int = 3
-    """Value (brightness) bins of the colour histogram."""
-    orientation_bins: int = 9
-    """Unsigned gradient-orientation bins over [0, 180) degrees."""
-    gradient_grid: int = 2
-    """The crop is split into gradient_grid x gradient_grid cells, each with its own orientation histogram."""
-    radial_bins: int = 8
-    """Bins of the centroid-distance distribution over [0, 2] RMS radii."""
-    colour_weight: float = 1.0
-    """Weight of the colour block before the final normalisation."""
-    gradient_weight: float = 0.5
-    """Weight of the gradient block."""
-    shape_weight: float = 0.5
-    """Weight of the mask-shape block."""
 
 
 def descriptor_kind(config: DescriptorConfig) -> str:

@@ -5,7 +5,7 @@ of a mesh with the mapper's losses and optimiser, except that every input is kno
 so each step samples rays from all views (no online keyframe policy); 500 steps, the model at the
 last step is stored. `fit_object` does exactly that with the mapper's own pieces: the views go to a
 `FrameStore` once, every step builds the keyframe schedule directly (all views, or a seeded random
-subset), then sampler -> train_step -> AdamW, as `Mapper._optimise`.
+subset), then one `engine.training.ModelGroup.step` (sampler -> train_step -> AdamW), as the mapper.
 
 `fit_mesh_entry` renders a mesh (through the injected `MeshRendererFactory`, `engine.library.views`:
 MuJoCo from tools/build_library.py, the open3d ray caster by default), fits a model to the renders
@@ -21,11 +21,17 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from engine.backend import select
 from engine.camera import Intrinsics, check_rigid
 from engine.config import MapperConfig
+from engine.keyframes import FrameStore, enlarged_boxes
+from engine.objects import cube_transform
+from engine.training import ModelGroup, RayDraw
 
 INSTANCE = 1
 """Instance id the fitted object has in the views uploaded to the frame store."""
+VIEW_DRAW_SALT = 31
+"""Salt of the seeded draw of each step's views (views_per_step > 0)."""
 
 
 class FitView(NamedTuple):
@@ -103,14 +109,6 @@ def _checked_views(views: Sequence) -> list[FitView]:
     return checked
 
 
-def _adamw_config(mapper: MapperConfig):
-    from kernels.taichi.adamw import AdamWConfig
-
-    optim = mapper.optim
-    return AdamWConfig(lr_grids=optim.grid_lr, lr_mlps=optim.mlp_lr, weight_decay_grids=optim.weight_decay,
-                       weight_decay_mlps=optim.weight_decay, beta1=optim.beta1, beta2=optim.beta2, eps=optim.eps)
-
-
 def fit_object(views: Sequence, box_lower, box_upper, config: FitConfig = FitConfig(),
                on_step: Callable[[int, float], None] | None = None) -> dict:
     """Fit a fresh object model to `views` (FitView or (rgb, depth, mask, T_wc, intrinsics) tuples).
@@ -123,21 +121,9 @@ def fit_object(views: Sequence, box_lower, box_upper, config: FitConfig = FitCon
     "world_to_cube": [3, 4], "spec": ModelSpec, "loss": final total loss,
     "loss_history": [steps, 4] (depth, colour, mask, total) of every step}.
     """
-    import taichi as ti
-
-    from engine.backend import select
-    from engine.keyframes import FrameStore, enlarged_boxes
-    from engine.objects import cube_transform
-    from kernels.reference.losses import LossConfig as KernelLossConfig
-    from kernels.taichi.adamw import adamw_step
-    from kernels.taichi.neural_field import build_kernels
-    from kernels.taichi.params import ObjectModels
-    from kernels.taichi.sampler import RayBatch, build_sampler
-
     views = _checked_views(views)
     mapper = config.mapper
     select(mapper.backend, warp=False)
-    dtype = ti.f64 if mapper.dtype == "f64" else ti.f32
     sampling = mapper.sampling
     spec = mapper.model.spec(sampling.samples_per_ray)
     world_to_cube = cube_transform(box_lower, box_upper)
@@ -160,36 +146,22 @@ def fit_object(views: Sequence, box_lower, box_upper, config: FitConfig = FitCon
     slots, boxes = np.array(slots, np.int32), np.array(boxes, np.int32)
     per_step = len(slots) if config.views_per_step == 0 else min(config.views_per_step, len(slots))
 
-    models = ObjectModels(spec, dtype, capacity=1)
+    group = ModelGroup(spec, mapper.dtype, config.rays, capacity=1)
+    models = group.models
     models.initialise([0], seed=config.seed)
     models.set_transform(0, world_to_cube)
-    kernels = build_kernels(spec, dtype)
-    sampler = build_sampler(spec.samples_per_ray, dtype)
-    batch = RayBatch(1, config.rays, spec.samples_per_ray, dtype)
-    loss_config = KernelLossConfig(color_weight=mapper.loss.color_weight, mask_weight=mapper.loss.mask_weight,
-                                   depth_variance_epsilon=mapper.loss.depth_variance_eps_m2)
-    adamw = _adamw_config(mapper)
-    object_ids, model_slots = np.array([INSTANCE], np.int32), np.array([0], np.int32)
-    slots_device = ti.ndarray(ti.i32, (1,))
-    slots_device.from_numpy(model_slots)
-    active = np.ones(1, np.int32)
-    sigma = sampling.surface_band_m / 3.0
+    loss, adamw = mapper.loss.kernel(), mapper.optim.adamw()
+    intrinsics_px = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
     history = np.zeros((config.steps, 4))
     for step in range(config.steps):
         if per_step == len(slots):
             chosen = np.arange(len(slots))
         else:
-            chosen = np.sort(np.random.default_rng([config.seed, step, 31]).choice(len(slots), per_step,
-                                                                                  replace=False))
-        sampler(*store.arrays(), slots[chosen][None], boxes[chosen][None], object_ids, model_slots,
-                models.world_to_cube, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, sigma,
-                config.seed & 0xFFFFFFFF, step & 0xFFFFFFFF, sampling.near_limit_m, *batch.arrays())
-        terms = kernels.train_step(models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color,
-                                   models.world_to_cube, models.grad_grid_shape, models.grad_grid_color,
-                                   models.grad_mlp_geometry, models.grad_mlp_color, slots_device, *batch.arrays(),
-                                   config=loss_config)
-        history[step] = terms.to_numpy()[0]
-        adamw_step(models, active, adamw)
+            chosen = np.sort(np.random.default_rng([config.seed, step, VIEW_DRAW_SALT]).choice(
+                len(slots), per_step, replace=False))
+        draw = RayDraw(store.arrays(), slots[chosen][None], boxes[chosen][None], intrinsics_px,
+                       sampling.surface_band_m / 3.0, config.seed, step, sampling.near_limit_m)
+        history[step] = group.step([0], [INSTANCE], loss, adamw, draw).numpy()[0]
         if on_step is not None:
             on_step(step, float(history[step, 3]))
     values = models.get_object(0)

@@ -166,8 +166,6 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     every pose for the descriptor, are skipped with a warning (no surface to register against).
     on_object(instance_id, status) reports progress.
     """
-    import taichi as ti
-
     from engine import checkpoint as checkpoints
     from engine.backend import select
     from engine.config import ConfigError, load_config
@@ -176,8 +174,7 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     from engine.library.registration import voxel_size_for
     from engine.library.store import ModelParameters, Provenance
     from engine.objects import box_in_cube, cube_transform
-    from kernels.taichi.neural_field import build_kernels
-    from kernels.taichi.params import ObjectModels
+    from engine.training import ModelGroup
 
     run_dir = Path(run_dir)
     resolved = _read_json(run_dir / "config.json")
@@ -192,15 +189,14 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     except checkpoints.CheckpointError as error:
         raise RunLibraryError(str(error)) from None
     select(config.backend, warp=False)
-    dtype = ti.f64 if mapper.dtype == "f64" else ti.f32
     spec = mapper.model.spec(mapper.sampling.samples_per_ray)
-    models = ObjectModels(spec, dtype, capacity=1)
+    group = ModelGroup(spec, mapper.dtype, mapper.sampling.rays_per_object, capacity=1)
+    models, kernels = group.models, group.kernels
     try:
         models.load_state_dict(arrays["objects"])
     except (KeyError, ValueError) as error:
         raise RunLibraryError(f"{run_dir / 'checkpoint.npz'}: object models do not match config.json ({error})") \
             from None
-    kernels = build_kernels(spec, dtype)
     store = arrays["store"]
     intrinsics, categories = _dataset_info(resolved, tuple(np.asarray(store["rgb"]).shape[1:3]), run_dir)
     if config.render_scale != 1.0:

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from engine.camera import Intrinsics, check_rigid
+from engine.library.descriptor import HandcraftedDescriptor, retrieve
+from engine.library.registration import ObjectView, register, score
 from engine.library.store import LibraryEntry
 
 
@@ -85,20 +87,19 @@ class ObjectObservation:
 class AutoMatcher:
     """Descriptor retrieval, then registration of each candidate; the best validated pose wins."""
 
-    def __init__(self, entries: list[LibraryEntry], prior_config, registration_config=None, descriptor=None):
-        from engine.library.descriptor import HandcraftedDescriptor
-        from engine.library.registration import RegistrationConfig
-
+    def __init__(self, entries: list[LibraryEntry], prior_config, registration_config=None, descriptor=None,
+                 device: str = "cpu"):
+        """prior_config: `engine.config.PriorConfig` (retrieval thresholds, top_k); registration_config:
+        default its `registration`; descriptor: default the handcrafted one of its `descriptor`;
+        device: Warp device of the reprojection check."""
         self.entries = entries
         self.config = prior_config
-        self.registration = registration_config or RegistrationConfig()
-        self.descriptor = descriptor or HandcraftedDescriptor()
+        self.registration = registration_config or prior_config.registration
+        self.descriptor = descriptor or HandcraftedDescriptor(prior_config.descriptor)
         self.kind = getattr(self.descriptor, "kind", None)
+        self.device = device
 
     def match(self, observation: ObjectObservation) -> PriorMatch:
-        from engine.library.descriptor import retrieve
-        from engine.library.registration import ObjectView, register, score
-
         start = time.perf_counter()
         result = PriorMatch(observation.instance_id, observation.frame_index, False, "")
         try:
@@ -124,7 +125,7 @@ class AutoMatcher:
                           intrinsics=observation.intrinsics)
         best = None
         for entry, similarity in candidates:
-            registration = register(entry, view, self.registration)
+            registration = register(entry, view, self.registration, device=self.device)
             if best is None or score(registration) > score(best[2]):
                 best = (entry, similarity, registration)
         entry, similarity, registration = best

@@ -35,69 +35,10 @@ import dataclasses
 import numpy as np
 
 from engine.camera import Intrinsics, backproject, check_rigid, project
+from engine.config import RegistrationConfig
 
 DEFAULT_VOXEL_FRACTION = 1.0 / 40.0
 """Library clouds are downsampled with voxel = this x the object's largest box side."""
-
-
-@dataclasses.dataclass(frozen=True)
-class RegistrationConfig:
-    """Registration and validation settings; distances are in voxels of the entry's cloud."""
-
-    normal_radius_voxels: float = 2.5
-    """Radius of the normal estimation neighbourhood, voxels."""
-    feature_radius_voxels: float = 5.0
-    """Radius of the FPFH neighbourhood of new library clouds, voxels (registration uses the radius
-    stored with the entry)."""
-    max_neighbours: int = 100
-    """Neighbours at most for normals and FPFH."""
-    ransac_distance_voxels: float = 1.5
-    """RANSAC inlier distance, voxels."""
-    ransac_iterations: int = 50_000
-    """RANSAC iterations at most."""
-    ransac_confidence: float = 0.999
-    """RANSAC stops early at this confidence."""
-    ransac_restarts: int = 4
-    """RANSAC runs at most (seeds seed, seed + 1, ...), until one yields a validated pose whose
-    fractions reach `settled_score`: partial views of large objects (a table seen from close by)
-    often need a second or third draw."""
-    settled_score: float = 2.97
-    """fitness + in-mask + not-in-front (each <= 1) of a validated pose that needs no further
-    RANSAC draw (a mug validated at 2.93 with its handle 107 degrees off: keep drawing)."""
-    spin_starts: int = 8
-    """ICP starts per RANSAC pose: the pose spun about the object-frame z axis (up, for meshes and for
-    gravity-aligned run frames) through the cloud centroid in equal steps; near-rotationally
-    symmetric objects (mugs, bottles) often leave RANSAC with the wrong yaw. 1 = RANSAC pose only."""
-    flip_starts: bool = True
-    """Also start ICP from each spin turned upside down (a half turn about object x): the visible
-    side of a cup or bowl fits both ways up, and only the reprojection check tells them apart."""
-    icp_distances_voxels: tuple[float, ...] = (2.0, 1.0, 0.5)
-    """Correspondence distances of successive point-to-plane ICP stages, voxels."""
-    icp_distance_voxels: float = 1.5
-    """Correspondence distance of the validation fitness, voxels."""
-    icp_iterations: int = 60
-    """Point-to-plane ICP iterations at most."""
-    min_view_points: int = 30
-    """Fewer downsampled current-view points than this: no registration attempted."""
-    min_fitness: float = 0.8
-    """Fraction of current-view points within icp_distance of the entry cloud (paper: 0.8)."""
-    min_in_mask: float = 0.9
-    """Fraction of checked entry points that must reproject into the mask (paper: 90 %)."""
-    min_not_in_front: float = 0.9
-    """Fraction of checked entry points that must not lie in front of the measured depth (paper: 90 %)."""
-    depth_tolerance: float = 0.02
-    """Metres a point may lie in front of the measured depth (paper: 2 cm)."""
-    mask_window: int = 1
-    """Mask tolerance of the reprojection check, pixels."""
-    min_checked_points: int = 30
-    """Fewer visible, observable entry points than this: validation fails (no evidence)."""
-    hidden_point_radius_factor: float = 100.0
-    """Hidden point removal radius = this x the distance from the camera to the farthest point."""
-    seed: int = 0
-    """Seed of open3d's RANSAC. Poses then repeat up to the last bits (~1e-16 measured): open3d's
-    parallel reductions do not fix their summation order."""
-    device: str = "cpu"
-    """Warp device of the reprojection check ('cpu' or 'cuda:0')."""
 
 
 @dataclasses.dataclass
@@ -181,7 +122,7 @@ def _estimate_normals(cloud, voxel: float, config: RegistrationConfig) -> None:
     import open3d as o3d
 
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_voxels * voxel,
-                                                                max_nn=config.max_neighbours // 3))
+                                                                max_nn=config.normal_max_neighbours))
 
 
 def _fpfh(cloud, radius: float, config: RegistrationConfig):
@@ -275,8 +216,10 @@ def view_cloud(view: ObjectView, voxel_size: float, config: RegistrationConfig):
 # ------------------------------------------------------------------------------ registration
 
 
-def register(entry, view: ObjectView, config: RegistrationConfig = RegistrationConfig()) -> RegistrationResult:
-    """Align `entry` (engine.library.store.LibraryEntry) to `view` and validate the pose.
+def register(entry, view: ObjectView, config: RegistrationConfig = RegistrationConfig(),
+             device: str = "cpu") -> RegistrationResult:
+    """Align `entry` (engine.library.store.LibraryEntry) to `view` and validate the pose (the
+    reprojection check on Warp device `device`).
 
     RANSAC runs up to `ransac_restarts` times (seeds seed, seed + 1, ...), stopping after the first
     run that yields a validated pose scoring `settled_score`; each pose seeds ICP from `spin_starts` spins (x2 with flips),
@@ -301,7 +244,8 @@ def register(entry, view: ObjectView, config: RegistrationConfig = RegistrationC
         starts = [_spin(centre, 2 * np.pi * k / config.spin_starts) @ flip @ coarse.transformation
                   for flip in flips for k in range(max(config.spin_starts, 1))]
         for start in starts:
-            result = validate(entry, view, _refine(source, target, start, voxel, config), config, source=source)
+            result = validate(entry, view, _refine(source, target, start, voxel, config), config, source=source,
+                              device=device)
             result.ransac_fitness = float(coarse.fitness)
             if best is None or score(result) > score(best):
                 best = result
@@ -319,7 +263,7 @@ def _ransac(source, target, source_features, target_features, voxel: float, seed
     return registration.registration_ransac_based_on_feature_matching(
         source, target, source_features, target_features, False, distance,
         registration.TransformationEstimationPointToPoint(False), 3,
-        [registration.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+        [registration.CorrespondenceCheckerBasedOnEdgeLength(config.ransac_edge_length_ratio),
          registration.CorrespondenceCheckerBasedOnDistance(distance)],
         registration.RANSACConvergenceCriteria(config.ransac_iterations, config.ransac_confidence))
 
@@ -411,8 +355,9 @@ def _observable(points: np.ndarray, view: ObjectView, config: RegistrationConfig
 
 
 def validate(entry, view: ObjectView, T_world_object: np.ndarray, config: RegistrationConfig = RegistrationConfig(),
-             source=None) -> RegistrationResult:
-    """Check a pose of `entry` against `view`: fitness and the reprojection rule of the module docstring."""
+             source=None, device: str = "cpu") -> RegistrationResult:
+    """Check a pose of `entry` against `view`: fitness and the reprojection rule of the module docstring
+    (the reprojection check on Warp device `device`)."""
     from kernels.warp.reprojection import reprojection_check
 
     T_world_object = check_rigid(T_world_object, "T_world_object")
@@ -433,7 +378,7 @@ def validate(entry, view: ObjectView, T_world_object: np.ndarray, config: Regist
     else:
         agreement = reprojection_check(checked, view.mask, np.asarray(view.depth, np.float32), view.T_wc,
                                        view.intrinsics, tolerance=config.depth_tolerance,
-                                       window=config.mask_window, device=config.device)
+                                       window=config.mask_window, device=device)
         in_mask, not_in_front = float(agreement.in_mask), float(agreement.not_in_front)
         if in_mask < config.min_in_mask:
             reasons.append(f"{in_mask:.1%} of visible entry points reproject into the mask "

@@ -240,7 +240,7 @@ def test_mlp_background_trains_yields_a_mesh_and_resumes(smoke_scene):
     losses = [report.losses[BACKGROUND_ID][3] for report in reports if BACKGROUND_ID in report.losses]
     assert len(losses) >= 10
     assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3]), losses
-    mesh = mapper.extract_background_mesh()
+    mesh = mapper.background_mesh()
     assert mesh is not None and len(mesh.faces) > 100
     # (Box growth keeping the field: test_taichi_frequency.py.)
     # Checkpoint round trip: a fresh mapper continues from the same state.

@@ -162,20 +162,19 @@ def test_mesh_library_completes_objects_better_than_from_scratch(second_trajecto
 def test_keyframe_synthesis_keeps_parts_the_second_video_never_sees(smoke_scene, mesh_library, second_trajectory_runs):
     """GT points no frame of the run sees (object bottoms, the table's underside) stay completed
     about as well as the library model completes them before the run."""
-    import taichi as ti
     import trimesh
 
     from engine.evaluation.metrics import point_to_surface_distance, sample_surface
     from engine.evaluation.visibility import SeenOracle
-    from engine.mapper import ModelGroup
     from engine.meshing import extract_mesh
+    from engine.training import ModelGroup
 
     prior_run, _ = second_trajectory_runs["priors"]
     sequence = open_sequence(smoke_scene / "seq1")
     entries = Library(mesh_library, create=False).load_all()
     truth = GroundTruthMatcher(entries, sequence.objects)
     spec = load_config().model.spec(14)
-    group = ModelGroup(spec, ti.f32, rays=16, capacity=1)
+    group = ModelGroup(spec, "f32", rays=16, capacity=1)
     oracle = SeenOracle(sequence, max_frames=RUN_FRAMES)
     checked = 0
     for info in sequence.objects:

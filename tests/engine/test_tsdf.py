@@ -28,7 +28,7 @@ def smoke_metrics(smoke, tmp_path_factory):
     (run / "meshes").mkdir()
     for instance_id, mesh in mapper.meshes().items():
         mesh.export(run / "meshes" / f"obj_{instance_id}.ply")
-    mapper.scene_mesh().export(run / "scene.ply")
+    mapper.background_mesh().export(run / "scene.ply")
     write_json(run / "config.json", {"dataset": {"path": str(sequence.path)}, "method": "tsdf", "seed": 0})
     return evaluate_run(run, sequence.path, EvaluationConfig(object_density_per_m2=5e4, evaluate_scene=False))
 
@@ -71,7 +71,7 @@ def test_meshes_stay_in_the_known_boxes_and_carry_the_object_colours(smoke):
 
 def test_background_holds_no_object(smoke):
     sequence, mapper = smoke
-    background = mapper.scene_mesh()
+    background = mapper.background_mesh()
     assert background is not None and len(background.faces) > 100
     for info in sequence.objects[1:]:  # mug and bowl (the table top touches nothing else)
         gt = load_mesh(info.mesh, info.name)
@@ -90,7 +90,7 @@ def test_known_extent_crops_what_lies_outside(smoke):
         mapper.step(sequence[position])
     mesh = mapper.meshes()[table.instance_id]
     assert mesh.vertices[:, 2].min() >= top_half[0][2] - 1e-9
-    assert mapper.scene_mesh() is None
+    assert mapper.background_mesh() is None
 
 
 def test_config_and_boxes_are_validated():

@@ -1,0 +1,1 @@
+"""Reconstruction methods behind one protocol, and their registry (`engine.methods.base`)."""
