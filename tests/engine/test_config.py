@@ -1,0 +1,100 @@
+"""The config tree: every setting of a run in config.json, typed merges, kernel-side conversions."""
+import dataclasses
+import json
+import typing
+
+import pytest
+
+import engine.config as config_module
+from engine.config import ConfigError, MapperConfig, load_config, to_dict
+
+
+def _documented_fields(cls) -> set[str]:
+    """Fields of a config dataclass followed by a docstring in its source."""
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    documented = set()
+    for statement, following in zip(body, body[1:]):
+        if isinstance(statement, ast.AnnAssign) and isinstance(following, ast.Expr) and \
+                isinstance(following.value, ast.Constant) and isinstance(following.value.value, str):
+            documented.add(statement.target.id)
+    return documented
+
+
+def _sections(cls=MapperConfig):
+    hints = typing.get_type_hints(cls)
+    yield cls
+    for field in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[field.name]):
+            yield from _sections(hints[field.name])
+
+
+def test_every_leaf_setting_has_a_docstring():
+    for section in _sections():
+        hints = typing.get_type_hints(section)
+        leaves = {f.name for f in dataclasses.fields(section) if not dataclasses.is_dataclass(hints[f.name])}
+        missing = leaves - _documented_fields(section)
+        assert not missing, (section.__name__, sorted(missing))
+
+
+def test_registration_descriptor_tsdf_and_mapper_constants_are_in_config_json():
+    saved = json.loads(json.dumps(to_dict(load_config())))
+    registration = saved["priors"]["registration"]
+    assert registration["min_fitness"] == 0.8 and registration["ransac_restarts"] == 4
+    assert registration["icp_distances_voxels"] == [2.0, 1.0, 0.5] and registration["seed"] == 0
+    assert "device" not in registration, "the Warp device follows the backend, it is not a setting"
+    assert saved["priors"]["descriptor"]["crop_size"] == 64
+    assert saved["tsdf"]["object_voxel_m"] == 0.005 and saved["tsdf"]["box_margin_m"] == 0.02
+    assert saved["background"]["cloud_voxel_size_m"] == 0.05 and saved["background"]["cloud_max_voxels"] == 65536
+    assert saved["objects"]["pause_loss_range_frac"] == 0.01 and saved["objects"]["cloud_max_voxels"] == 4096
+    # A saved config.json loads back to the same config (resume and entries_from_run rely on it).
+    assert load_config(saved) == load_config()
+
+
+def test_tuples_keep_their_element_types_and_lengths():
+    config = load_config({"priors": {"registration": {"icp_distances_voxels": [2, 1.5]},
+                                     "descriptor": {"background": [0, 0.25, 1]}}})
+    assert config.priors.registration.icp_distances_voxels == (2.0, 1.5)
+    assert config.priors.descriptor.background == (0.0, 0.25, 1.0)
+    with pytest.raises(ConfigError, match=r"priors.descriptor.background: expected a list of 3 values"):
+        load_config({"priors": {"descriptor": {"background": [0.5, 0.5]}}})
+    with pytest.raises(ConfigError, match=r"model.geometry_hidden\[0\]: expected an integer"):
+        load_config({"model": {"geometry_hidden": [64.5]}})
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"tsdf": {"object_voxel_m": 0}}, r"config.tsdf: TSDFConfig.object_voxel_m must be positive"),
+    ({"tsdf": {"voxel": 1}}, r"config.tsdf.voxel: unknown field"),
+    ({"priors": {"registration": {"min_fitness": 1.5}}}, r"priors.registration.min_fitness: must be in \[0, 1\]"),
+    ({"priors": {"registration": {"icp_distances_voxels": []}}}, r"priors.registration.icp_distances_voxels"),
+    ({"background": {"cloud_voxel_size_m": 0}}, r"background.cloud_voxel_size_m: must be positive"),
+    ({"objects": {"cloud_min_component_frac": 2}}, r"objects.cloud_min_component_frac: must be in \[0, 1\]"),
+])
+def test_new_sections_are_validated(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(overrides)
+
+
+def test_kernel_configs_are_built_from_the_config_classes():
+    config = load_config(preset="fast")
+    adamw = config.optim.adamw()
+    assert (adamw.lr_grids, adamw.lr_mlps) == (0.02, 0.002)
+    assert adamw.weight_decay_grids == adamw.weight_decay_mlps == config.optim.weight_decay
+    loss = config.loss.kernel()
+    assert (loss.color_weight, loss.mask_weight, loss.depth_variance_epsilon) == (5.0, 10.0, 1e-4)
+    objects, background = config.objects.cloud(), config.background.cloud(config.objects)
+    assert (objects.voxel_size, objects.max_voxels, objects.min_mask_pixels) == (0.01, 4096, 100)
+    assert (background.voxel_size, background.max_voxels) == (0.05, 65536)
+    assert background.box_margin == objects.box_margin == config.objects.box_margin_frac
+
+
+def test_the_config_module_loads_no_kernel_runtime():
+    import subprocess
+    import sys
+
+    code = "import sys, engine.config; print(sorted(m for m in ('taichi', 'warp', 'open3d') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=config_module.__file__.rsplit("/engine/", 1)[0]).stdout
+    assert out.strip() == "[]"
