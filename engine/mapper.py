@@ -294,9 +294,6 @@ class Mapper:
     def object_ids(self) -> list[int]:
         return sorted(self.records)
 
-    def keyframe_bytes(self) -> int:
-        return self.store.live_bytes
-
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> tuple[dict, dict]:
         """(arrays, JSON header) holding everything needed to continue the run bit for bit."""
