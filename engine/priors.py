@@ -29,7 +29,9 @@ import numpy as np
 from engine.camera import nearest_rigid, project
 from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, PriorMatch
-from engine.library.store import LibraryError
+from engine.library.model_views import render_model
+from engine.library.store import Library, LibraryError
+from engine.objects import box_in_cube
 
 
 @dataclasses.dataclass
@@ -52,8 +54,6 @@ class PriorStatus:
 def load_entries(library_path: str, spec) -> list:
     """Entries of the library whose model layout fits `spec`; corrupt or incompatible ones are
     skipped with a warning naming them."""
-    from engine.library.store import Library
-
     library = Library(library_path, create=False)
     entries = []
     for entry in library.load_all():
@@ -136,9 +136,6 @@ class ObjectPriors:
     def synthetic_views(self, kernels, models, slot: int, entry, T_world_entry: np.ndarray, instance_id: int):
         """[(rgb uint8 [H, W, 3], depth, instance, T_wc, box)] rendered from model row `slot`
         (the entry's parameters) at the entry's keyframe poses, in the object's projected box."""
-        from engine.library.model_views import render_model
-        from engine.objects import box_in_cube
-
         poses = entry.keyframe_poses
         count = min(self.config.synthesis_views, len(poses))
         chosen = np.unique(np.round(np.linspace(0, len(poses) - 1, count)).astype(int)) if count else []

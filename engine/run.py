@@ -32,7 +32,7 @@ from engine.backend import select
 from engine.config import MapperConfig, to_dict
 from engine.datasets import open_sequence
 from engine.meshing import scene_mesh
-from engine.methods.base import METHODS, MethodError, method_info  # noqa: F401 - METHODS: the CLI's choices
+from engine.methods.base import MethodError, method_info
 
 
 class RunError(RuntimeError):

@@ -40,6 +40,11 @@ def sync() -> None:
     ti.sync()
 
 
+def print_kernel_profile() -> None:
+    """Print Taichi's per-kernel launch counts and times (runtime initialised with its profiler on)."""
+    ti.profiler.print_kernel_profiler_info("count")
+
+
 @dataclasses.dataclass(frozen=True)
 class RayDraw:
     """Where one step's rays come from: keyframes of a `engine.keyframes.FrameStore`, per model."""

@@ -18,10 +18,26 @@ names an existing sequence folder.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
+
+from engine.atomic_io import write_json, write_text
+from engine.backend import select
+from engine.benchmarks.quality import ensure_scene, format_cell, metric_columns
+from engine.config import ConfigError, load_config
+from engine.datasets import DatasetError, open_sequence
+from engine.evaluation.config import EvaluationConfig, completion_ratio_key, threshold_label
+from engine.evaluation.metrics import EvaluationError
+from engine.evaluation.report import write_outputs
+from engine.evaluation.run import evaluate_run
+from engine.mapper import Mapper
+from engine.run import RunError, reconstruct
+from kernels.warp.runtime import BackendUnavailable
 
 MODELS = ("grid", "mlp")
 PARTS = ("seen", "whole")
@@ -29,8 +45,6 @@ PARTS = ("seen", "whole")
 
 def background_row(metrics: dict, thresholds_m) -> dict:
     """Accuracy, completion and completion ratios (surface protocol) of the background block."""
-    from engine.evaluation.config import completion_ratio_key, threshold_label
-
     row = {}
     block = metrics.get("background")
     for part in PARTS:
@@ -45,13 +59,6 @@ def background_row(metrics: dict, thresholds_m) -> dict:
 def background_ms_per_frame(sequence_dir, config, frames: int, warmup_frames: int, warp_device: str) -> float:
     """Mean optimisation ms per frame of the background model alone over frames
     [warmup_frames, frames) (the first ones compile kernels), instance masks cleared."""
-    import dataclasses
-
-    import numpy as np
-
-    from engine.datasets import open_sequence
-    from engine.mapper import Mapper
-
     sequence = open_sequence(sequence_dir)
     intrinsics = sequence.intrinsics
     mapper = Mapper(config, intrinsics, intrinsics.height, intrinsics.width, warp_device=warp_device)
@@ -67,14 +74,10 @@ def background_ms_per_frame(sequence_dir, config, frames: int, warmup_frames: in
 
 
 def columns(thresholds_m) -> list[tuple[str, str]]:
-    from engine.benchmarks.quality import metric_columns
-
     return metric_columns(thresholds_m) + [("background_ms_per_frame", "bg ms/frame"), ("parameters", "parameters")]
 
 
 def markdown_table(result: dict) -> str:
-    from engine.benchmarks.quality import format_cell
-
     cols = columns(result["evaluation"]["thresholds_m"])
     lines = ["| background.model | " + " | ".join(header for _, header in cols) + " |",
              "|---|" + "---|" * len(cols)]
@@ -123,18 +126,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from engine.atomic_io import write_json, write_text
-    from engine.backend import select
-    from engine.benchmarks.quality import ensure_scene
-    from engine.config import ConfigError, load_config
-    from engine.datasets import DatasetError
-    from engine.evaluation.config import EvaluationConfig
-    from engine.evaluation.metrics import EvaluationError
-    from engine.evaluation.report import write_outputs
-    from engine.evaluation.run import evaluate_run
-    from engine.run import RunError, reconstruct
-    from kernels.warp.runtime import BackendUnavailable
-
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     models = [name.strip() for name in args.models.split(",") if name.strip()]
     if not models or set(models) - set(MODELS):

@@ -12,7 +12,12 @@ import time
 
 import numpy as np
 
+from engine.backend import select
+from engine.config import MapperConfig
+from engine.training import ModelGroup, print_kernel_profile, sync
+from kernels.reference import synthetic_batch
 from kernels.spec import ModelSpec, mlp_layer_offsets
+from kernels.taichi.neural_field import as_ndarray
 
 FP32_FLOOR_FLOPS = 60e12
 """Peak non-tensor fp32 rate used for the floor (H100 SXM: ~67 TFLOP/s; 60 as in DESIGN §5)."""
@@ -46,13 +51,7 @@ def main(argv) -> int:
     args = parse(argv)
     if args.objects < 1 or args.rays < 1 or args.repeats < 1:
         raise SystemExit("--objects, --rays and --repeats must be >= 1")
-    from engine.backend import select
     select(args.backend, warp=False)
-    from engine.config import MapperConfig
-    from engine.training import ModelGroup, sync
-    from kernels.reference import synthetic_batch
-    from kernels.taichi.neural_field import as_ndarray
-
     spec = ModelSpec()
     rng = np.random.default_rng(args.seed)
     fused = {"default": None, "fused": True, "staged": False}[args.training]
@@ -100,7 +99,5 @@ def main(argv) -> int:
     print(f"fp32 floor at {FP32_FLOOR_FLOPS / 1e12:.0f} TFLOP/s: {floor * 1e3:.3f} ms per step; "
           f"ratio to floor: {median / floor:.1f}x")
     if os.environ.get("PRIORMAP_TAICHI_PROFILE") == "1":
-        import taichi as ti  # the profiler is Taichi's own
-
-        ti.profiler.print_kernel_profiler_info("count")
+        print_kernel_profile()
     return 0

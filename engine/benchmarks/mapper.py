@@ -17,10 +17,12 @@ import time
 
 import numpy as np
 
+from engine.atomic_io import write_json
 from engine.backend import select
 from engine.camera import Intrinsics
 from engine.config import load_config, to_dict
-from engine.datasets import Frame
+from engine.datasets import Frame, open_sequence
+from engine.mapper import Mapper
 
 
 def _look_at(eye, target):
@@ -160,13 +162,11 @@ def main(argv) -> int:
     backend = select(args.backend)
     config = load_config(args.config, preset=None if args.preset == "paper" else args.preset, backend=args.backend)
     if args.dataset:
-        from engine.datasets import open_sequence
         sequence = open_sequence(args.dataset)
         frames = [sequence[i] for i in range(min(args.frames, len(sequence)))]
         intrinsics = sequence.intrinsics
     else:
         frames, intrinsics = synthetic_frames(args.synthetic_objects, args.frames, args.width, args.height)
-    from engine.mapper import Mapper
     rows = []
     current = [None]
     with host_timers(current) as host:
@@ -201,7 +201,6 @@ def main(argv) -> int:
         if label in host_median:
             print(f"| {label} | {host_median[label]:.1f} |")
     if args.json:
-        from engine.atomic_io import write_json
         write_json(args.json, {"median_ms": median, "rows": rows, "models": objects, "rays_per_step": rays,
                                "samples_per_s": samples_per_s, "host_median_ms": host_median, "backend": args.backend, "config": to_dict(config)})
     return 0

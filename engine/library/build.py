@@ -9,6 +9,7 @@ import dataclasses
 from typing import Sequence
 
 import numpy as np
+import trimesh
 
 from engine.camera import Intrinsics, backproject
 from engine.library.descriptor import HandcraftedDescriptor
@@ -126,8 +127,6 @@ def mesh_entry(name: str, category: str, mesh, uv, texture, model: ModelParamete
     The cloud is sampled on the surface (seam duplicates merged) with the faces' normals; the views
     (descriptor, keyframes) come from `render_mesh_views` with `renderer_factory`.
     """
-    import trimesh
-
     solid = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
     solid.merge_vertices()
     samples, faces = trimesh.sample.sample_surface(solid, config.surface_samples, seed=config.seed)

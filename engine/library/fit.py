@@ -20,11 +20,17 @@ from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
+import trimesh
 
 from engine.backend import select
 from engine.camera import Intrinsics, check_rigid
 from engine.config import MapperConfig
+from engine.datasets import read_scene_json
 from engine.keyframes import FrameStore, enlarged_boxes
+from engine.library.build import MeshEntryConfig, assemble_entry, cloud_from_views, render_mesh_views
+from engine.library.descriptor import HandcraftedDescriptor
+from engine.library.registration import voxel_size_for
+from engine.library.store import ModelParameters, Provenance
 from engine.objects import cube_transform
 from engine.training import ModelGroup, RayDraw
 
@@ -201,8 +207,6 @@ def _scene_json(path: Path) -> Path | None:
 def mesh_sources(paths: Sequence[str | os.PathLike], category: str | None = None) -> list[MeshSource]:
     """Meshes to build entries of: every object of a generated scene (or sequence) folder that has a
     canonical mesh (scene.json objects[].canonical_mesh, .category), and mesh files (`category` required)."""
-    from engine.datasets import read_scene_json
-
     sources = []
     for raw in paths:
         path = Path(raw)
@@ -245,8 +249,6 @@ def load_textured_mesh(path: str | os.PathLike):
     canonical meshes `meshes/canonical/obj_<id>.obj` + `.mtl` + `.png`); otherwise the mean vertex
     colour (if any) or DEFAULT_COLOUR is the flat colour.
     """
-    import trimesh
-
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as error:  # noqa: BLE001 - any loader failure is one clear error naming the file
@@ -303,11 +305,6 @@ def fit_mesh_entry(source: MeshSource, config: MeshFitConfig = MeshFitConfig(), 
     surface the model was fitted to; `engine.library.build.cloud_from_views`). Renders showing too
     little of the object for the descriptor are left out of the fit, the keyframes and the descriptor.
     """
-    from engine.library.build import MeshEntryConfig, assemble_entry, cloud_from_views, render_mesh_views
-    from engine.library.descriptor import HandcraftedDescriptor
-    from engine.library.registration import voxel_size_for
-    from engine.library.store import ModelParameters, Provenance
-
     mesh, uv, texture, colour = load_textured_mesh(source.mesh_path)
     render = MeshEntryConfig(views=config.views, distance_factor=config.distance_factor,
                              elevation_deg=config.elevation_deg, image_width=config.image_size,

@@ -18,8 +18,20 @@ from typing import Callable
 
 import numpy as np
 
+from engine import checkpoint as checkpoints
+from engine.backend import select
 from engine.camera import Intrinsics, nearest_rigid
+from engine.config import ConfigError, load_config
+from engine.datasets import DatasetError, open_sequence, read_scene_json
+from engine.library.build import assemble_entry, cloud_from_views
+from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.fit import INSTANCE, describable, entry_name
+from engine.library.model_views import render_model
+from engine.library.registration import voxel_size_for
+from engine.library.store import ModelParameters, Provenance
+from engine.library.views import RenderedView
+from engine.objects import ObjectRecord, box_in_cube, cube_transform
+from engine.training import ModelGroup
 
 UNKNOWN_CATEGORY = "unknown"
 """Category of objects whose run dataset has no scene.json category for them."""
@@ -77,8 +89,6 @@ def _read_json(path: Path) -> dict:
 def _dataset_info(resolved: dict, store_shape: tuple[int, int], where: Path):
     """(intrinsics, instance id -> category) from the run's dataset; a pinhole guess and no
     categories when the dataset is gone or has no scene.json."""
-    from engine.datasets import DatasetError, read_scene_json
-
     dataset = Path(resolved.get("dataset", {}).get("path", ""))
     scene_json = dataset / "scene.json"
     if scene_json.is_file():
@@ -88,8 +98,6 @@ def _dataset_info(resolved: dict, store_shape: tuple[int, int], where: Path):
         except DatasetError as error:
             warnings.warn(f"{scene_json}: unreadable ({error}); categories set to {UNKNOWN_CATEGORY!r}")
     try:
-        from engine.datasets import open_sequence
-
         intrinsics = open_sequence(dataset, layout=resolved["dataset"].get("layout", "auto")).intrinsics
     except Exception as error:  # noqa: BLE001 - any failure to reopen the dataset means: fall back
         height, width = store_shape
@@ -102,8 +110,6 @@ def _dataset_info(resolved: dict, store_shape: tuple[int, int], where: Path):
 
 def run_objects(header: dict, store: dict) -> list[RunObject]:
     """The objects of a checkpoint header, with the world poses of their keyframes (store slots)."""
-    from engine.objects import ObjectRecord
-
     mapper = header["mapper"]
     keyframes = mapper.get("keyframes", {})
     poses = np.asarray(store["pose"], np.float64)
@@ -128,9 +134,6 @@ def model_views(kernels, models, slot: int, poses_world, T_object_world: np.ndar
     observed: per pose (measured depth [H, W], object mask [H, W]) of the keyframe, any size (resampled
     to the render's by nearest pixel); a rendered pixel is then kept only inside the mask and within
     depth_tolerance of the measured depth (RunEntryConfig.observed_depth_tolerance)."""
-    from engine.library.model_views import render_model
-    from engine.library.views import RenderedView
-
     views = []
     for index, T_wc in enumerate(poses_world):
         colour, depth, seen = render_model(kernels, models, slot, T_wc, intrinsics, min_opacity, box_cube=box_cube)
@@ -166,16 +169,6 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     every pose for the descriptor, are skipped with a warning (no surface to register against).
     on_object(instance_id, status) reports progress.
     """
-    from engine import checkpoint as checkpoints
-    from engine.backend import select
-    from engine.config import ConfigError, load_config
-    from engine.library.build import assemble_entry, cloud_from_views
-    from engine.library.descriptor import HandcraftedDescriptor
-    from engine.library.registration import voxel_size_for
-    from engine.library.store import ModelParameters, Provenance
-    from engine.objects import box_in_cube, cube_transform
-    from engine.training import ModelGroup
-
     run_dir = Path(run_dir)
     resolved = _read_json(run_dir / "config.json")
     if resolved.get("method", "ours") != "ours":

@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from engine import checkpoint as checkpoints
 from engine.camera import Intrinsics, check_rigid
+from engine.datasets import DatasetError, read_scene_json
 from engine.library.descriptor import HandcraftedDescriptor, retrieve
 from engine.library.registration import ObjectView, register, score
 from engine.library.store import LibraryEntry
@@ -196,9 +198,6 @@ class GroundTruthMatcher:
         """GT objects of a run's dataset and the world -> object frames of its records (cached)."""
         if run_folder in self._run_sources:
             return self._run_sources[run_folder]
-        from engine import checkpoint as checkpoints
-        from engine.datasets import DatasetError, read_scene_json
-
         source = {"objects": {}, "record_frames": {}}
         folder = Path(run_folder)
         try:
