@@ -171,8 +171,8 @@ class Mapper:
                 self.keyframes.add_synthetic(record.instance_id, slot, box)
         target = record.world_to_cube()
         if not np.allclose(target, entry_to_cube, atol=1e-9):
-            resample_grids(models, [record.slot], target[None], seed=self._frame_seed(frame_index, salt=PRIOR_RESAMPLE_SALT),
-                           reinitialise=False)
+            resample_grids(models, [record.slot], target[None],
+                           seed=self._frame_seed(frame_index, salt=PRIOR_RESAMPLE_SALT), reinitialise=False)
         models.set_frozen(record.slot, grids=priors.freeze_grids, mlps=priors.freeze_mlps)
         record.loss_history = []
         record.paused = False
@@ -287,7 +287,8 @@ class Mapper:
             unseen = frame_index - record.last_seen_frame
             if unseen >= objects.pause_patience_frames and len(history) >= objects.pause_patience_frames:
                 # Converged: the loss no longer moves over the patience window.
-                if max(history) - min(history) <= objects.pause_loss_range_frac * max(abs(np.mean(history)), 1e-12):
+                scale = max(abs(np.mean(history)), 1e-12)
+                if max(history) - min(history) <= objects.pause_loss_range_frac * scale:
                     record.paused = True
 
     # ------------------------------------------------------------------ queries
