@@ -29,7 +29,7 @@ import numpy as np
 from engine.atomic_io import write_json, write_text
 from engine.backend import select
 from engine.benchmarks.quality import ensure_scene, format_cell, metric_columns
-from engine.config import ConfigError, load_config
+from engine.config import BACKGROUND_MODELS, ConfigError, load_config
 from engine.datasets import DatasetError, open_sequence
 from engine.evaluation.config import EvaluationConfig, completion_ratio_key, threshold_label
 from engine.evaluation.metrics import EvaluationError
@@ -39,7 +39,6 @@ from engine.mapper import Mapper
 from engine.run import RunError, reconstruct
 from kernels.warp.runtime import BackendUnavailable
 
-MODELS = ("grid", "mlp")
 PARTS = ("seen", "whole")
 
 
@@ -109,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="folder receiving the generated scene (default %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("runs/background"),
                         help="output folder for runs, evaluations and the table (default %(default)s)")
-    parser.add_argument("--models", default=",".join(MODELS), help="comma-separated background.model values "
+    parser.add_argument("--models", default=",".join(BACKGROUND_MODELS), help="comma-separated background.model values "
                                                                    "(default %(default)s)")
     parser.add_argument("--preset", choices=("fast", "paper"), default="fast",
                         help="mapper settings (default %(default)s: the 2-core CPU settings)")
@@ -128,8 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     models = [name.strip() for name in args.models.split(",") if name.strip()]
-    if not models or set(models) - set(MODELS):
-        print(f"error: --models must be a subset of {MODELS}, got {args.models!r}", file=sys.stderr)
+    if not models or set(models) - set(BACKGROUND_MODELS):
+        print(f"error: --models must be a subset of {BACKGROUND_MODELS}, got {args.models!r}", file=sys.stderr)
         return 2
     log = lambda message: print(message, file=sys.stderr)
     try:
