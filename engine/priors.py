@@ -27,8 +27,11 @@ import warnings
 import numpy as np
 
 from engine.camera import nearest_rigid, project
+from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, PriorMatch
-from engine.library.store import LibraryError
+from engine.library.model_views import render_model
+from engine.library.store import Library, LibraryError
+from engine.objects import box_in_cube
 
 
 @dataclasses.dataclass
@@ -51,8 +54,6 @@ class PriorStatus:
 def load_entries(library_path: str, spec) -> list:
     """Entries of the library whose model layout fits `spec`; corrupt or incompatible ones are
     skipped with a warning naming them."""
-    from engine.library.store import Library
-
     library = Library(library_path, create=False)
     entries = []
     for entry in library.load_all():
@@ -72,8 +73,7 @@ class ObjectPriors:
 
     def __init__(self, config, entries: list, intrinsics, class_names: dict | None = None,
                  ground_truth=None, warp_device: str = "cpu"):
-        from engine.library.registration import RegistrationConfig
-
+        """config: `engine.config.PriorConfig` (its descriptor and registration sections drive 'auto' mode)."""
         self.config = config
         self.entries = {entry.name: entry for entry in entries}
         self.intrinsics = intrinsics
@@ -84,7 +84,8 @@ class ObjectPriors:
                                    "this dataset has none")
             self.matcher = GroundTruthMatcher(entries, ground_truth)
         else:
-            self.matcher = AutoMatcher(entries, config, RegistrationConfig(device=warp_device))
+            self.matcher = AutoMatcher(entries, config, config.registration, HandcraftedDescriptor(config.descriptor),
+                                       device=warp_device)
         self.status: dict[int, PriorStatus] = {}
         self.queue: list[int] = []
 
@@ -135,9 +136,6 @@ class ObjectPriors:
     def synthetic_views(self, kernels, models, slot: int, entry, T_world_entry: np.ndarray, instance_id: int):
         """[(rgb uint8 [H, W, 3], depth, instance, T_wc, box)] rendered from model row `slot`
         (the entry's parameters) at the entry's keyframe poses, in the object's projected box."""
-        from engine.library.model_views import render_model
-        from engine.objects import box_in_cube
-
         poses = entry.keyframe_poses
         count = min(self.config.synthesis_views, len(poses))
         chosen = np.unique(np.round(np.linspace(0, len(poses) - 1, count)).astype(int)) if count else []

@@ -9,6 +9,7 @@ import dataclasses
 from typing import Sequence
 
 import numpy as np
+import trimesh
 
 from engine.camera import Intrinsics, backproject
 from engine.library.descriptor import HandcraftedDescriptor
@@ -87,7 +88,7 @@ def cloud_from_views(views: Sequence[RenderedView], voxel_size: float,
         if len(cloud.points) < 3:
             continue
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-            radius=config.normal_radius_voxels * voxel_size, max_nn=config.max_neighbours // 3))
+            radius=config.normal_radius_voxels * voxel_size, max_nn=config.normal_max_neighbours))
         cloud.orient_normals_towards_camera_location(view.T_wc[:3, 3])
         points.append(np.asarray(cloud.points))
         normals.append(np.asarray(cloud.normals))
@@ -126,8 +127,6 @@ def mesh_entry(name: str, category: str, mesh, uv, texture, model: ModelParamete
     The cloud is sampled on the surface (seam duplicates merged) with the faces' normals; the views
     (descriptor, keyframes) come from `render_mesh_views` with `renderer_factory`.
     """
-    import trimesh
-
     solid = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
     solid.merge_vertices()
     samples, faces = trimesh.sample.sample_surface(solid, config.surface_samples, seed=config.seed)
