@@ -3,11 +3,10 @@ from __future__ import annotations
 
 import dataclasses
 
+from kernels.taichi import runtime as taichi_runtime
+from kernels.warp import runtime as warp_runtime
+
 BACKENDS = ("cpu", "gpu")
-
-
-class BackendUnavailable(RuntimeError):
-    """The requested backend cannot run on this machine (e.g. --backend gpu without CUDA)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -19,19 +18,13 @@ class Backend:
 
 
 def select(name: str, *, taichi: bool = True, warp: bool = True) -> Backend:
-    """Initialise the requested runtimes; 'gpu' without CUDA raises `BackendUnavailable`."""
+    """Initialise the requested runtimes; 'gpu' without CUDA raises
+    `kernels.common.errors.BackendUnavailable`."""
     if name not in BACKENDS:
         raise ValueError(f"--backend must be one of {BACKENDS}, got {name!r}")
     warp_device = "cpu" if name == "cpu" else "cuda:0"
-    try:
-        if taichi:
-            from kernels.taichi import runtime as taichi_runtime
-            taichi_runtime.init(name)
-        if warp:
-            from kernels.warp import runtime as warp_runtime
-            warp_device = warp_runtime.device(name)
-    except RuntimeError as error:
-        if type(error).__name__ == "BackendUnavailable":
-            raise BackendUnavailable(str(error)) from error
-        raise
+    if taichi:
+        taichi_runtime.init(name)
+    if warp:
+        warp_device = warp_runtime.device(name)
     return Backend(name=name, warp_device=warp_device)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.atomic_io import write_bytes
+from kernels.common.atomic_io import write_bytes
 
 FORMAT_VERSION = 1
 _HEADER = "__header__"

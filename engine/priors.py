@@ -26,7 +26,7 @@ import warnings
 
 import numpy as np
 
-from engine.camera import nearest_rigid, project
+from kernels.common.camera import nearest_rigid, project
 from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, PriorMatch
 from engine.library.store import LibraryError
 

@@ -23,7 +23,7 @@ import numpy as np
 import trimesh
 
 from engine import checkpoint as checkpoints
-from engine.atomic_io import write_json, write_text, write_with
+from kernels.common.atomic_io import write_json, write_text, write_with
 from engine.backend import select
 from engine.config import MapperConfig, to_dict
 from engine.datasets import open_sequence

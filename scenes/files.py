@@ -1,48 +1,15 @@
-"""Atomic output files: a reader never sees a half-written file, a killed run never leaves one.
-
-scenes/ may not import engine, so this is scenes' own copy of the temp-file + os.replace idea.
-"""
+"""Dataset files of the generator: PNG, PLY and textured OBJ writers, byte-reproducible and atomic
+(`kernels.common.atomic_io`, the project's one atomic writer)."""
 from __future__ import annotations
 
-import contextlib
-import json
 import os
-import tempfile
 from pathlib import Path
-from typing import Any, Iterator
 
 import imageio.v3 as iio
 import numpy as np
 import trimesh
 
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path` (same suffix); rename it onto `path` on success."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix or ".tmp", dir=target.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        yield tmp
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-
-
-def write_text(path: str | os.PathLike, text: str) -> None:
-    write_bytes(path, text.encode("utf-8"))
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-    write_text(path, json.dumps(obj, indent=2) + "\n")
+from kernels.common.atomic_io import write_bytes, write_text
 
 
 def encode_png(image: np.ndarray) -> bytes:
@@ -94,6 +61,3 @@ def write_textured_obj(path: str | os.PathLike, vertices: np.ndarray, faces: np.
     write_text(obj_path.with_suffix(".mtl"), mtl)
     write_text(obj_path, "\n".join(lines) + "\n")
 
-
-def read_png(path: str | os.PathLike) -> np.ndarray:
-    return iio.imread(path)

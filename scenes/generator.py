@@ -24,21 +24,22 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from tqdm import tqdm
 
-from scenes import files
+from kernels.common.atomic_io import write_json, write_text
+from kernels.common.camera import DEPTH_PNG_SCALE, mujoco_intrinsics
+from scenes import assets, files
 from scenes.layout import SceneObject, build_objects, choose_moved, object_box, rearrange
 from scenes.model import (ModelConfig, background_geom_classes, build_model, gt_object_meshes, gt_room_meshes,
                           object_geom_ids, settle)
 from scenes.noise import NoiseConfig, apply_depth_noise, apply_mask_noise
-from scenes.render import SceneRenderer, intrinsics
+from scenes.render import SceneRenderer
 from scenes.spec import SceneSpec, load_spec
 from scenes.trajectory import KINDS, SceneExtent, TrajectoryConfig, make_trajectory
 
 GENERATOR_VERSION = "priormap-scenes 1.0"
 FORMAT = "priormap-sequence"
 FORMAT_VERSION = 1
-DEPTH_SCALE = 1000.0
-"""Depth PNG units per metre (millimetres)."""
 REARRANGED_VARIANT = "rearranged"
 
 
@@ -104,8 +105,6 @@ def generate_scene(preset: str | os.PathLike | dict, out_dir: str | os.PathLike,
 
 def class_table(objects: list[SceneObject]) -> dict[str, int]:
     """Category -> class id, the assets' stable ids for every category (scene.json lists them all)."""
-    from scenes import assets
-
     table = dict(assets.CATEGORY_CLASS_IDS)
     for obj in objects:
         if obj.spec.category not in table:  # spec validation prevents this; keep ids well defined anyway
@@ -115,8 +114,6 @@ def class_table(objects: list[SceneObject]) -> dict[str, int]:
 
 def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, config: GenerationConfig,
              progress: bool = True) -> GeneratedScene:
-    from scenes import assets
-
     config.validate()
     spec = load_spec(preset)
     out = Path(out_dir)
@@ -168,8 +165,6 @@ def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, confi
 def _progress(total: int, description: str, enabled: bool):
     if not enabled:
         return None
-    from tqdm import tqdm
-
     return tqdm(total=total, desc=description, unit="frame")
 
 
@@ -220,7 +215,7 @@ def format_pose_line(T: np.ndarray) -> str:
 def _render_sequence(sequence_dir: Path, index: int, spec: SceneSpec, objects: list[SceneObject], model, renderer,
                      config: GenerationConfig, classes: dict[str, int], mesh_dir: Path, moved: set[str],
                      preset_label: str, variant: str, bar) -> None:
-    K = intrinsics(config.width, config.height, config.model.fovy_deg)
+    K = mujoco_intrinsics(config.width, config.height, config.model.fovy_deg)
     poses = make_trajectory(scene_extent(spec, objects), config.frames, config.fps, config.trajectory,
                             np.random.default_rng([config.seed, 1, index]))
     geom_to_instance = np.zeros(model.ngeom + 1, np.uint16)  # index geom + 1, so -1 (nothing) -> 0
@@ -249,7 +244,7 @@ def _render_sequence(sequence_dir: Path, index: int, spec: SceneSpec, objects: l
         for future in pending:
             future.result()
     _remove_stale_frames(sequence_dir, config.frames)
-    files.write_text(sequence_dir / "traj_w_c.txt", "".join(format_pose_line(T) + "\n" for T in poses))
+    write_text(sequence_dir / "traj_w_c.txt", "".join(format_pose_line(T) + "\n" for T in poses))
     _write_manifest(sequence_dir, spec, objects, config, classes, instance_class, K, mesh_dir, moved, preset_label,
                     variant)
 
@@ -273,7 +268,7 @@ def _frame_images(renderer, T_wc, config, K, index, i, geom_to_instance, geom_to
 
 def depth_to_png(depth: np.ndarray) -> np.ndarray:
     """Metres (0 = invalid) -> uint16 millimetres, rounded; beyond 65.535 m saturates."""
-    return np.clip(np.round(depth.astype(np.float64) * DEPTH_SCALE), 0, 65535).astype(np.uint16)
+    return np.clip(np.round(depth.astype(np.float64) * DEPTH_PNG_SCALE), 0, 65535).astype(np.uint16)
 
 
 FRAME_KINDS = ("rgb", "depth", "semantic_instance", "semantic_class")
@@ -303,8 +298,8 @@ def _write_manifest(sequence_dir, spec, objects, config, classes, instance_class
     manifest = {
         "format": FORMAT, "version": FORMAT_VERSION,
         "width": config.width, "height": config.height, "fps": float(config.fps), "num_frames": config.frames,
-        "intrinsics": K,
-        "depth_scale": DEPTH_SCALE,
+        "intrinsics": {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy},
+        "depth_scale": DEPTH_PNG_SCALE,
         "classes": [{"id": class_id, "name": name} for name, class_id in sorted(classes.items(), key=lambda kv: kv[1])],
         "background_classes": background_classes,
         "objects": [{
@@ -323,4 +318,4 @@ def _write_manifest(sequence_dir, spec, objects, config, classes, instance_class
             "settled": config.settle, "version": GENERATOR_VERSION, "fovy_deg": config.model.fovy_deg,
         },
     }
-    files.write_json(sequence_dir / "scene.json", manifest)
+    write_json(sequence_dir / "scene.json", manifest, sort_keys=False)

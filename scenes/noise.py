@@ -12,6 +12,9 @@ import math
 
 import numpy as np
 
+from kernels.common.camera import image_rays
+from kernels.common.inputs import as_intrinsics
+
 
 @dataclasses.dataclass(frozen=True)
 class NoiseConfig:
@@ -106,12 +109,10 @@ def edge_band(depth: np.ndarray, threshold: float, width: int) -> np.ndarray:
     return dilate(jump, width - 1) & valid
 
 
-def grazing(depth: np.ndarray, intrinsics: dict[str, float], max_angle_deg: float) -> np.ndarray:
-    """Valid pixels whose depth-derived normal is more than `max_angle_deg` from the viewing ray."""
-    h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    rays = np.stack([(u - intrinsics["cx"]) / intrinsics["fx"], (v - intrinsics["cy"]) / intrinsics["fy"],
-                     np.ones_like(u)], axis=-1)
+def grazing(depth: np.ndarray, intrinsics, max_angle_deg: float) -> np.ndarray:
+    """Valid pixels whose depth-derived normal is more than `max_angle_deg` from the viewing ray
+    (`intrinsics`: anything `kernels.common.inputs.as_intrinsics` takes)."""
+    rays = image_rays(as_intrinsics(intrinsics), *depth.shape)
     points = rays * depth[..., None]
     dx = _shift(points, 0, -1, 0.0) - _shift(points, 0, 1, 0.0)
     dy = _shift(points, -1, 0, 0.0) - _shift(points, 1, 0, 0.0)
@@ -123,7 +124,7 @@ def grazing(depth: np.ndarray, intrinsics: dict[str, float], max_angle_deg: floa
     return valid & (cosine < math.cos(math.radians(max_angle_deg)))
 
 
-def apply_depth_noise(depth: np.ndarray, intrinsics: dict[str, float], config: NoiseConfig,
+def apply_depth_noise(depth: np.ndarray, intrinsics, config: NoiseConfig,
                       rng: np.random.Generator) -> np.ndarray:
     out = depth.astype(np.float64).copy()
     valid = out > 0

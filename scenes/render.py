@@ -2,36 +2,15 @@
 
 Two draws per frame with one renderer and reused buffers: a lit RGB draw, and a segmentation draw
 (flat id colours) whose depth buffer gives the depth (the RGB draw's depth is wrong with reflective
-materials, DESIGN §4). The camera pose is written straight into MjData's camera, so nothing is
+materials; docs/conventions.md). The camera pose is written straight into MjData's camera, so nothing is
 recompiled per frame. Any pinhole intrinsics (fx != fy, off-centre principal point) can be rendered
 by overwriting the OpenGL frustum MuJoCo derives from the camera's fovy (`set_pinhole_frustum`).
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-CV_TO_MJ = np.diag([1.0, -1.0, -1.0])
-"""R_mj = R_cv @ CV_TO_MJ: MuJoCo cameras look along -z with y up, OpenCV along +z with y down."""
-
-
-def intrinsics(width: int, height: int, fovy_deg: float) -> dict[str, float]:
-    """Pinhole intrinsics of a MuJoCo camera in the integer-pixel-centre convention."""
-    focal = (height / 2) / math.tan(math.radians(fovy_deg) / 2)
-    return {"fx": focal, "fy": focal, "cx": width / 2 - 0.5, "cy": height / 2 - 0.5}
-
-
-def mujoco_camera_from_opencv(T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(position, 3x3 MuJoCo camera rotation) of an OpenCV camera-to-world pose."""
-    return T_wc[:3, 3].copy(), T_wc[:3, :3] @ CV_TO_MJ
-
-
-def opencv_from_mujoco_camera(position: np.ndarray, R_mj: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(R_mj).reshape(3, 3) @ CV_TO_MJ
-    T[:3, 3] = position
-    return T
+from kernels.common.camera import mujoco_camera_from_opencv
 
 
 def set_pinhole_frustum(scene, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> None:
@@ -96,7 +75,8 @@ class SceneRenderer:
     def render(self, T_wc: np.ndarray, intrinsics=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """RGB uint8 [H,W,3], planar depth float32 metres [H,W] (0 = nothing hit), geom id int32 [H,W] (-1 = none).
 
-        intrinsics: None for the model camera's fovy (`intrinsics()`), else any object with fx, fy,
+        intrinsics: None for the model camera's fovy (`kernels.common.camera.mujoco_intrinsics`), else any
+        object with fx, fy,
         cx, cy (pixels) and width, height equal to the renderer's.
         """
         import mujoco

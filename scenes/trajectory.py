@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from kernels.common.camera import look_at
 from scenes.layout import Box
 
 KINDS = ("orbit", "walk")
@@ -41,25 +42,6 @@ class TrajectoryConfig:
     max_turn_rate: float = 90.0
     """Fastest turn of the viewing direction, degrees per second (a target passing close by is followed
     no faster than a person would turn)."""
-
-
-def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """OpenCV camera-to-world pose at `position` looking at `target` with no roll (world z up)."""
-    forward = target - position
-    forward = forward / np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    if np.linalg.norm(right) < 1e-6:  # looking straight down/up: any right vector will do
-        right = np.array([1.0, 0.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, forward, position
-    return T
-
-
-def bspline(control: np.ndarray, count: int) -> np.ndarray:
-    """`count` points of the uniform cubic B-spline of `control` [K, D] (K >= 4), evenly in parameter."""
-    return bspline_at(control, np.linspace(0.0, len(control) - 3, count))
 
 
 def bspline_at(control: np.ndarray, s: np.ndarray) -> np.ndarray:

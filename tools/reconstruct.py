@@ -49,7 +49,7 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from engine.backend import BackendUnavailable
+    from kernels.common.errors import BackendUnavailable
     from engine.config import ConfigError, load_config
     from engine.datasets import DatasetError
     from engine.run import RunError, reconstruct

@@ -115,7 +115,7 @@ class TSDFObjectMapper:
 
     def _box_mask(self, frame, instance_mask: np.ndarray, box: Box) -> np.ndarray:
         """`instance_mask` minus the pixels whose depth point lies outside `box`."""
-        from engine.camera import backproject
+        from kernels.common.camera import backproject
 
         valid = instance_mask & (frame.depth > 0)
         points = backproject(frame.depth, frame.intrinsics, frame.T_wc, valid)

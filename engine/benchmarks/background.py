@@ -123,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from engine.atomic_io import write_json, write_text
+    from kernels.common.atomic_io import write_json, write_text
     from engine.backend import select
     from engine.benchmarks.quality import ensure_scene
     from engine.config import ConfigError, load_config
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     from engine.evaluation.report import write_outputs
     from engine.evaluation.run import evaluate_run
     from engine.run import RunError, reconstruct
-    from kernels.warp.runtime import BackendUnavailable
+    from kernels.common.errors import BackendUnavailable
 
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     models = [name.strip() for name in args.models.split(",") if name.strip()]

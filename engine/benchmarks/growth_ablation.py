@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     from engine.evaluation.ablation import GrowthAblationConfig, markdown_table, run_growth_ablation
     from engine.evaluation.metrics import EvaluationError
     from engine.run import RunError
-    from kernels.warp.runtime import BackendUnavailable
+    from kernels.common.errors import BackendUnavailable
 
     args = build_parser().parse_args(argv)
     log = lambda message: print(message, file=sys.stderr)

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from engine.backend import select
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 from engine.config import load_config, to_dict
 from engine.datasets import Frame
 
@@ -201,7 +201,7 @@ def main(argv) -> int:
         if label in host_median:
             print(f"| {label} | {host_median[label]:.1f} |")
     if args.json:
-        from engine.atomic_io import write_json
+        from kernels.common.atomic_io import write_json
         write_json(args.json, {"median_ms": median, "rows": rows, "models": objects, "rays_per_step": rays,
                                "samples_per_s": samples_per_s, "host_median_ms": host_median, "backend": args.backend, "config": to_dict(config)})
     return 0

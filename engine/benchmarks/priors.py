@@ -150,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from engine.atomic_io import write_json, write_text
+    from kernels.common.atomic_io import write_json, write_text
     from engine.benchmarks.quality import mapper_config, summary_row
     from engine.evaluation.config import EvaluationConfig
     from engine.evaluation.report import write_outputs

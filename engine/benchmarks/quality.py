@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         from engine.benchmarks.growth_ablation import main as ablation_main
         argv.remove("--ablation-growth")
         return ablation_main(argv)
-    from engine.atomic_io import write_json, write_text
+    from kernels.common.atomic_io import write_json, write_text
     from engine.config import ConfigError
     from engine.datasets import DatasetError
     from engine.evaluation.config import EvaluationConfig
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     from engine.evaluation.report import write_outputs
     from engine.evaluation.run import evaluate_run
     from engine.run import RunError, reconstruct
-    from kernels.warp.runtime import BackendUnavailable
+    from kernels.common.errors import BackendUnavailable
 
     args = build_parser().parse_args(argv)
     scenes = [name.strip() for name in args.scenes.split(",") if name.strip()]

@@ -80,7 +80,8 @@ def main(argv) -> int:
     from kernels.warp.culling import VisibilityAccumulator
     from kernels.warp.pointcloud import ObjectCloudConfig, ObjectClouds
     from kernels.warp.reprojection import reprojection_check_labels
-    from kernels.warp.runtime import BackendUnavailable, device
+    from kernels.common.errors import BackendUnavailable
+    from kernels.warp.runtime import device
 
     try:
         warp_device = device(args.backend)

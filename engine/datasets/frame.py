@@ -5,7 +5,7 @@ import dataclasses
 
 import numpy as np
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 
 
 @dataclasses.dataclass

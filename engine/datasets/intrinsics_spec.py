@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 from engine.datasets.errors import DatasetError
 
 INTRINSICS_FILES = ("intrinsics.json", "cam_params.json")

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.camera import check_rigid
+from kernels.common.camera import check_rigid
 from engine.datasets.errors import DatasetError
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.camera import Intrinsics, resample_to_intrinsics
+from kernels.common.camera import Intrinsics, resample_to_intrinsics
 from engine.datasets.errors import DatasetError
 from engine.datasets.images import image_size, label_to_int, read_depth, read_image, rgb_to_float
 from engine.datasets.numbering import check_same_frames, check_strided, numbered_files

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from engine.camera import Intrinsics, check_rigid
+from kernels.common.camera import Intrinsics, check_rigid
 from engine.datasets.errors import DatasetError
 from engine.datasets.sequence import ObjectInfo
 

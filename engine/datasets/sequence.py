@@ -8,7 +8,7 @@ from typing import Iterator
 
 import numpy as np
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 from engine.datasets.errors import DatasetError
 from engine.datasets.frame import Frame
 

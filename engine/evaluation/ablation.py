@@ -273,7 +273,7 @@ def plot(result: dict, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from engine.atomic_io import write_with
+    from kernels.common.atomic_io import write_with
 
     figure, axis = plt.subplots(figsize=(6.0, 3.6))
     for name, colour in zip(result["variants"], ("tab:blue", "tab:orange", "tab:green")):
@@ -300,7 +300,7 @@ def plot(result: dict, path: str | Path) -> None:
 
 def write_outputs(result: dict, out_dir: str | Path) -> dict[str, Path]:
     """ablation.json, ablation.md, ablation.png in `out_dir` (atomic writes)."""
-    from engine.atomic_io import write_json, write_text
+    from kernels.common.atomic_io import write_json, write_text
 
     out_dir = Path(out_dir)
     paths = {"json": out_dir / "ablation.json", "markdown": out_dir / "ablation.md", "figure": out_dir / "ablation.png"}

@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from engine.evaluation.report import markdown_tables, write_outputs
     from engine.evaluation.run import evaluate_run
-    from kernels.warp.runtime import BackendUnavailable
+    from kernels.common.errors import BackendUnavailable
 
     args = build_parser().parse_args(argv)
     try:

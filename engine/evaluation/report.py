@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from engine.atomic_io import write_json, write_text, write_with
+from kernels.common.atomic_io import write_json, write_text, write_with
 from engine.evaluation.config import completion_ratio_key, threshold_label
 
 

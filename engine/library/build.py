@@ -10,7 +10,7 @@ from typing import Sequence
 
 import numpy as np
 
-from engine.camera import Intrinsics, backproject
+from kernels.common.camera import Intrinsics, backproject
 from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.registration import (DEFAULT_VOXEL_FRACTION, RegistrationConfig, SurfaceCloud, library_cloud,
                                          voxel_size_for)

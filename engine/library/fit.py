@@ -21,7 +21,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from engine.camera import Intrinsics, check_rigid
+from kernels.common.camera import Intrinsics, check_rigid
 from engine.config import MapperConfig
 
 INSTANCE = 1
@@ -86,7 +86,7 @@ def _checked_views(views: Sequence) -> list[FitView]:
         view = FitView(*view)
         where = f"fit_object view {index}"
         if not isinstance(view.intrinsics, Intrinsics):
-            raise ValueError(f"{where}: intrinsics must be engine.camera.Intrinsics, got {type(view.intrinsics)}")
+            raise ValueError(f"{where}: intrinsics must be kernels.common.camera.Intrinsics, got {type(view.intrinsics)}")
         if view.intrinsics != first.intrinsics:
             raise ValueError(f"{where}: intrinsics {view.intrinsics} differ from view 0's {first.intrinsics} "
                              f"(one fit takes views of one camera)")

@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from engine.camera import Intrinsics, nearest_rigid
+from kernels.common.camera import Intrinsics, nearest_rigid
 from engine.library.fit import INSTANCE, describable, entry_name
 
 UNKNOWN_CATEGORY = "unknown"

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.camera import Intrinsics, check_rigid
+from kernels.common.camera import Intrinsics, check_rigid
 from engine.library.store import LibraryEntry
 
 

@@ -1,7 +1,7 @@
 """Renders of a trained object model as RGB-D + mask images (library clouds, keyframe synthesis)."""
 import numpy as np
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 
 
 def render_model(kernels, models, slot: int, T_wc: np.ndarray, intrinsics: Intrinsics, min_opacity: float = 0.5,

@@ -34,7 +34,7 @@ import dataclasses
 
 import numpy as np
 
-from engine.camera import Intrinsics, backproject, check_rigid, project
+from kernels.common.camera import Intrinsics, backproject, check_rigid, project
 
 DEFAULT_VOXEL_FRACTION = 1.0 / 40.0
 """Library clouds are downsampled with voxel = this x the object's largest box side."""

@@ -120,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from engine.atomic_io import write_json
+    from kernels.common.atomic_io import write_json
     from engine.config import load_config
     from engine.datasets import DatasetError, open_sequence
     from engine.library.store import Library, LibraryError

@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.views import MeshRendererFactory, orbit_poses, raycast_mesh_renderer
 

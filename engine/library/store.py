@@ -36,7 +36,7 @@ from typing import Iterable
 
 import numpy as np
 
-from engine.camera import Intrinsics, check_rigid
+from kernels.common.camera import Intrinsics, check_rigid
 from kernels.spec import ModelSpec
 
 FORMAT = "priormap-library-entry"

@@ -20,7 +20,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from engine.camera import Intrinsics, check_rigid, pixel_rays
+from kernels.common.camera import Intrinsics, check_rigid, look_at, pixel_rays
 
 LIGHT_DIRECTION = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
 """Unit direction towards the light, scene frame (z up: light from above)."""
@@ -227,24 +227,6 @@ class RaycastRenderer:
         column = np.clip(np.floor(uv[:, 0] * width), 0, width - 1).astype(np.int64)
         row = np.clip(np.floor((1.0 - uv[:, 1]) * height), 0, height - 1).astype(np.int64)
         return surface.texture[row, column].astype(np.float64) / 255.0
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Camera -> world pose (OpenCV axes) of a camera at `eye` looking at `target` with `up` roughly up."""
-    eye, target, up = (np.asarray(x, np.float64) for x in (eye, target, up))
-    forward = target - eye
-    if np.linalg.norm(forward) < 1e-12:
-        raise ValueError("look_at: eye and target coincide")
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        right = np.cross(forward, [1.0, 0.0, 0.0] if abs(forward[0]) < 0.9 else [0.0, 1.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([right, down, forward], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def orbit_poses(centre, distance: float, count: int, rng: np.random.Generator,

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_points, as_pose, project_to_pixels
+from kernels.common.camera import project_to_pixels
+from kernels.common.inputs import as_depth, as_intrinsics, as_points, as_pose
 
 OBJECT_TAU = 0.02
 SCENE_TAU = 0.03

@@ -39,8 +39,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kernels.reference.boxes import BOX_MARGIN, grow_boxes
-from kernels.reference.geometry_inputs import (as_depth, as_intrinsics, as_label_image, as_pose, backproject,
-                                              count_mask_pixels)
+from kernels.common.camera import backproject_with_pixels
+from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_pose
+from kernels.common.instances import count_mask_pixels
 
 NEIGHBOUR_OFFSETS = np.array(
     [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
@@ -287,7 +288,7 @@ class ReferenceObjectClouds:
         if self.config.edge_window > 0:
             usable = np.where(behind_own_edge(depth, instance, self.config.edge_window, self.config.edge_jump),
                               0.0, depth).astype(np.float32)
-        points, flat = backproject(usable, camera, pose)
+        points, flat = backproject_with_pixels(usable, camera, pose)
         ids_of_points = instance.reshape(-1)[flat]
         coarsened, grew, new_boxes = [], [], []
         for instance_id in counted:

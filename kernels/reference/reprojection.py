@@ -20,14 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kernels.reference.geometry_inputs import (
-    as_depth,
-    as_intrinsics,
-    as_label_image,
-    as_points,
-    as_pose,
-    project_to_pixels,
-)
+from kernels.common.camera import project_to_pixels
+from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_points, as_pose
 
 DEPTH_TOLERANCE = 0.02
 MASK_WINDOW = 1

@@ -5,11 +5,9 @@ import os
 
 import taichi as ti
 
+from kernels.common.errors import BackendUnavailable
+
 _initialised_backend: str | None = None
-
-
-class BackendUnavailable(RuntimeError):
-    """The requested backend cannot run on this machine."""
 
 
 def init(backend: str = "cpu") -> str:

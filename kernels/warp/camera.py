@@ -1,10 +1,10 @@
-"""Warp functions for the camera conventions of `kernels.reference.geometry_inputs` (float64)."""
+"""Warp functions for the camera conventions of `kernels.common.camera` (float64)."""
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
 
-from kernels.reference.geometry_inputs import MIN_PROJECTION_DEPTH
+from kernels.common.camera import MIN_PROJECTION_DEPTH
 
 wp.set_module_options({"enable_backward": False})
 

@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from kernels.reference.culling import OBJECT_TAU, SCENE_TAU, check_stride
-from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_points, as_pose
+from kernels.common.inputs import as_depth, as_intrinsics, as_points, as_pose
 from kernels.warp.camera import intrinsics_argument, nearest_pixel, pose_arguments, world_to_camera
 
 wp.set_module_options({"enable_backward": False})

@@ -19,8 +19,8 @@ import numpy as np
 import warp as wp
 
 from kernels.reference.boxes import grow_boxes
-from kernels.reference.geometry_inputs import (MAX_INSTANCE_ID, as_depth, as_intrinsics, as_label_image, as_pose,
-                                              count_mask_pixels)
+from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_pose
+from kernels.common.instances import MAX_INSTANCE_ID, count_mask_pixels
 from kernels.reference.pointcloud import (
     NEIGHBOUR_OFFSETS,
     GrowthReport,

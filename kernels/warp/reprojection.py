@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_label_image, as_points, as_pose
+from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_points, as_pose
 from kernels.reference.reprojection import (
     DEPTH_TOLERANCE,
     MASK_WINDOW,

@@ -3,11 +3,9 @@ from __future__ import annotations
 
 import warp as wp
 
+from kernels.common.errors import BackendUnavailable
+
 _initialised = False
-
-
-class BackendUnavailable(RuntimeError):
-    """The requested backend cannot run on this machine."""
 
 
 def device(backend: str = "cpu") -> str:

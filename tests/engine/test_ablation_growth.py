@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.atomic_io import write_json
-from engine.camera import Intrinsics
 from engine.evaluation.ablation import (GrowthAblationConfig, RunHistory, aligned_values, read_history,
                                         run_growth_ablation, summarise)
 from engine.evaluation.metrics import EvaluationError
-from test_evaluation_synthetic import SceneObject, look_at, render, write_sequence
+from kernels.common.atomic_io import write_json
+from kernels.common.camera import Intrinsics, look_at
+from test_evaluation_synthetic import SceneObject, render, write_sequence
 
 
 def test_values_are_aligned_on_each_growth_and_summarised():

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 from engine.datasets import DatasetError, Frame, detect_layout, open_sequence
 
 W, H, N = 16, 12, 3

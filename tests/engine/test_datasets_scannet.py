@@ -5,7 +5,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from engine.camera import Intrinsics, resample_to_intrinsics
+from kernels.common.camera import Intrinsics, resample_to_intrinsics
 from engine.datasets import DatasetError, detect_layout, open_sequence
 from tests.engine.test_datasets import random_pose
 

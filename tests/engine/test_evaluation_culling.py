@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.camera import Intrinsics
 from engine.evaluation.metrics import mesh_metrics
 from engine.evaluation.visibility import NEVER, SeenOracle
+from kernels.common.camera import Intrinsics, look_at
 from kernels.reference.culling import seen_vertices as reference_seen_vertices
-from test_evaluation_synthetic import SceneObject, look_at, render
+from test_evaluation_synthetic import SceneObject, render
 
 CAMERA = Intrinsics(fx=200.0, fy=200.0, cx=79.5, cy=59.5, width=160, height=120)
 HALF = 0.05  # cube [-5, 5] cm x [-5, 5] cm x [0, 10] cm

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.atomic_io import write_json
+from kernels.common.atomic_io import write_json
 from engine.evaluation.cli import main as evaluate_main
 from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import EvaluationError

@@ -13,9 +13,9 @@ import imageio.v3 as iio
 import numpy as np
 import trimesh
 
-from engine.camera import Intrinsics, pixel_rays, project
 from engine.datasets import Frame
 from engine.evaluation.metrics import point_to_surface_distance
+from kernels.common.camera import Intrinsics, look_at, pixel_rays, project
 
 
 @dataclass
@@ -25,21 +25,6 @@ class SceneObject:
     colour: tuple[float, float, float]
     name: str
     category: str
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_wc of an OpenCV camera at `eye` looking at `target` (z forward, y down)."""
-    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
-    forward = target - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        right = np.cross(forward, (0.0, 1.0, 0.0))
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, forward, eye
-    return T
 
 
 def render(objects: list[SceneObject], intrinsics: Intrinsics, T_wc: np.ndarray, index: int = 0) -> Frame:
@@ -97,7 +82,7 @@ def render_sequence(objects, poses, intrinsics=SMALL_CAMERA) -> list[Frame]:
 
 
 def write_sequence(scene_dir: Path, frames: list[Frame], objects: list[SceneObject], name: str = "seq0") -> Path:
-    """Write frames + GT meshes in the priormap layout (DESIGN §3); returns the sequence folder."""
+    """Write frames + GT meshes in the priormap layout (docs/conventions.md); returns the sequence folder."""
     sequence_dir = scene_dir / name
     mesh_dir = scene_dir / "meshes"
     for sub in ("rgb", "depth", "semantic_instance", "semantic_class"):

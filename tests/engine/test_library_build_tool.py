@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 from engine.config import load_config
 from engine.library.fit import FitConfig, FitView, fit_object, mesh_sources, views_from_rendered
 from engine.library.store import Library
@@ -159,7 +159,7 @@ def test_run_tool_makes_one_entry_per_object(smoke_scene, tmp_path):
     from scipy.spatial import cKDTree
 
     from engine import checkpoint
-    from engine.camera import backproject
+    from kernels.common.camera import backproject
     from engine.datasets import open_sequence
     from engine.library.registration import voxel_size_for
     from engine.run import reconstruct

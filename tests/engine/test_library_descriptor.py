@@ -11,7 +11,8 @@ from engine.library.descriptor import (DEFAULT_THRESHOLD, DescriptorConfig, Desc
                                        HandcraftedDescriptor, average_descriptors, crop_object, descriptor_kind,
                                        make_descriptor, retrieve)
 from engine.library.store import Library
-from engine.library.views import RaycastRenderer, look_at
+from engine.library.views import RaycastRenderer
+from kernels.common.camera import look_at
 from scenes.assets import make_asset
 from tests.engine.test_library_views import INTRINSICS, random_entry
 

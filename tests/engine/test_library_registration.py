@@ -7,7 +7,8 @@ import trimesh
 
 from engine.library.build import MeshEntryConfig, mesh_entry
 from engine.library.registration import ObjectView, RegistrationConfig, register, validate, visible_points
-from engine.library.views import RaycastRenderer, look_at
+from engine.library.views import RaycastRenderer
+from kernels.common.camera import look_at
 from scenes.assets import make_asset
 from tests.engine.test_library_views import INTRINSICS, random_entry
 

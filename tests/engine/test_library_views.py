@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.camera import Intrinsics, backproject, check_rigid
 from engine.library.store import LibraryEntry, ModelParameters, Provenance
-from engine.library.views import RaycastRenderer, look_at, orbit_poses
+from engine.library.views import RaycastRenderer, orbit_poses
+from kernels.common.camera import Intrinsics, backproject, check_rigid, look_at
 from kernels.spec import ModelSpec
 
 SMALL_SPEC = ModelSpec(grid_levels=2, grid_base_resolution=4, grid_scale=1.5, geometry_hidden=(8,),

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from engine.atomic_io import write_json
+from kernels.common.atomic_io import write_json
 from engine.baselines.tsdf import TSDFConfig, TSDFObjectMapper, gt_object_boxes, reconstruct_sequence
 from engine.datasets import open_sequence
 from engine.evaluation.config import EvaluationConfig

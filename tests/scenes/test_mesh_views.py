@@ -3,10 +3,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.camera import Intrinsics, backproject
-from engine.library.views import RaycastRenderer, look_at
+from engine.library.views import RaycastRenderer
+from kernels.common.camera import Intrinsics, backproject, look_at, mujoco_intrinsics
 from scenes.mesh_views import MeshViewRenderer
-from scenes.render import intrinsics as fovy_intrinsics
 
 # fx != fy and an off-centre principal point: the frustum must follow the intrinsics, not MuJoCo's fovy
 SKEWED = Intrinsics(250.0, 270.0, 140.2, 130.7, 300, 220)
@@ -64,8 +63,7 @@ def test_colours_come_from_the_texture_not_mirrored():
 
 def test_flat_colour_without_texture_and_default_intrinsics_unchanged():
     box = trimesh.creation.box(extents=[0.1, 0.08, 0.06])
-    K = fovy_intrinsics(160, 120, 45.0)  # exactly MuJoCo's own projection of a 45 degree camera
-    K = Intrinsics(K["fx"], K["fy"], K["cx"], K["cy"], 160, 120)
+    K = mujoco_intrinsics(160, 120, 45.0)  # exactly MuJoCo's own projection of a 45 degree camera
     with MeshViewRenderer(box.vertices, box.faces, colour=(0.2, 0.8, 0.2)) as renderer:
         T_wc = look_at([0.2, -0.15, 0.12], [0, 0, 0])
         view = renderer.render(T_wc, K)

@@ -4,9 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from scenes.generator import DEPTH_SCALE, depth_to_png, format_pose_line
-from scenes.render import CV_TO_MJ, intrinsics, mujoco_camera_from_opencv, opencv_from_mujoco_camera
-from scenes.trajectory import look_at, rotation_vector_to_matrix
+from kernels.common.camera import (CV_TO_MJ, DEPTH_PNG_SCALE, look_at, mujoco_camera_from_opencv, mujoco_intrinsics,
+                                   opencv_from_mujoco_camera)
+from scenes.generator import depth_to_png, format_pose_line
+from scenes.trajectory import rotation_vector_to_matrix
 from tests.scenes.conftest import load_sequence
 
 
@@ -50,15 +51,15 @@ def test_mujoco_renders_a_known_point_where_the_intrinsics_project_it(tmp_path):
         _, depth, geom_ids = renderer.render(T_wc)
     finally:
         renderer.close()
-    K = intrinsics(width, height, fovy)
+    K = mujoco_intrinsics(width, height, fovy)
     p = np.linalg.inv(T_wc) @ np.append(point, 1.0)
-    u, v = K["fx"] * p[0] / p[2] + K["cx"], K["fy"] * p[1] / p[2] + K["cy"]
+    u, v = K.fx * p[0] / p[2] + K.cx, K.fy * p[1] / p[2] + K.cy
     vs, us = np.nonzero(geom_ids == 0)
     assert len(us) > 30
     assert abs(us.mean() - u) < 0.2 and abs(vs.mean() - v) < 0.2  # a half-pixel error would fail
     assert abs(depth[geom_ids == 0].min() - (p[2] - 0.04)) < 0.003
-    assert K["fx"] == pytest.approx((height / 2) / math.tan(math.radians(fovy) / 2))
-    assert (K["cx"], K["cy"]) == (width / 2 - 0.5, height / 2 - 0.5)
+    assert K.fx == pytest.approx((height / 2) / math.tan(math.radians(fovy) / 2))
+    assert (K.cx, K.cy) == (width / 2 - 0.5, height / 2 - 0.5)
 
 
 def test_pose_file_lines_parse_back_to_the_poses():
@@ -84,8 +85,8 @@ def test_depth_png_is_millimetres():
     mm = depth_to_png(depth)
     assert mm.dtype == np.uint16
     np.testing.assert_array_equal(mm, [[0, 0, 1, 1234], [1235, 10000, 65535, 65535]])
-    assert DEPTH_SCALE == 1000.0
-    back = mm.astype(np.float64) / DEPTH_SCALE
+    assert DEPTH_PNG_SCALE == 1000.0
+    back = mm.astype(np.float64) / DEPTH_PNG_SCALE
     ok = depth < 65.5
     assert np.all(np.abs(back[ok] - depth[ok]) <= 0.0005 + 1e-6)
 

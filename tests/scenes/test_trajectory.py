@@ -4,9 +4,9 @@ import math
 import numpy as np
 import pytest
 
+from kernels.common.camera import mujoco_intrinsics
 from scenes.generator import scene_extent
 from scenes.layout import build_objects
-from scenes.render import intrinsics
 from scenes.spec import load_spec
 from scenes.trajectory import TrajectoryConfig, _point_free, make_trajectory
 
@@ -18,12 +18,12 @@ def tabletop_extent():
 
 
 def visible(poses, points, width=640, height=480, fovy=55.0):
-    K = intrinsics(width, height, fovy)
+    K = mujoco_intrinsics(width, height, fovy)
     result = []
     for T in poses:
         p = (points - T[:3, 3]) @ T[:3, :3]
-        u = K["fx"] * p[:, 0] / p[:, 2] + K["cx"]
-        v = K["fy"] * p[:, 1] / p[:, 2] + K["cy"]
+        u = K.fx * p[:, 0] / p[:, 2] + K.cx
+        v = K.fy * p[:, 1] / p[:, 2] + K.cy
         result.append((p[:, 2] > 0.1) & (u >= 0) & (u < width) & (v >= 0) & (v < height))
     return np.array(result)
 

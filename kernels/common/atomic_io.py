@@ -1,4 +1,8 @@
-"""Atomic file writes: a reader never sees a half-written output, a killed run never corrupts one."""
+"""Atomic file writes: a reader never sees a half-written output, a killed run never corrupts one.
+
+Every file the project writes (run folders, evaluations, libraries, generated scenes) goes through
+a temporary file beside the target, flushed to disk and renamed onto it in one step (`os.replace`).
+"""
 from __future__ import annotations
 
 import contextlib
@@ -42,8 +46,9 @@ def write_text(path: str | os.PathLike, text: str) -> None:
     write_bytes(path, text.encode("utf-8"))
 
 
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-    write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+def write_json(path: str | os.PathLike, obj: Any, *, sort_keys: bool = True) -> None:
+    """Indented JSON with a final newline; `sort_keys=False` keeps the dict order (scene.json)."""
+    write_text(path, json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n")
 
 
 def write_with(path: str | os.PathLike, writer: Callable[[Path], None]) -> None:

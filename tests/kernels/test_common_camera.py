@@ -1,8 +1,8 @@
-"""engine.camera: the pinhole convention, projection round trips, rays, pose checks, resampling."""
+"""kernels.common.camera: the pinhole convention, projection round trips, rays, pose checks, resampling."""
 import numpy as np
 import pytest
 
-from engine.camera import (Intrinsics, backproject, check_rigid, pixel_rays, project,
+from kernels.common.camera import (Intrinsics, backproject, check_rigid, pixel_rays, project,
                            resample_to_intrinsics)
 
 K = Intrinsics(fx=554.26, fy=540.5, cx=319.5, cy=239.5, width=640, height=480)
