@@ -23,4 +23,12 @@ setup(
         "matplotlib>=3.8,<4",
     ],
     extras_require={"test": ["pytest>=8,<10"]},
+    # the same commands as tools/*.py (thin wrappers over these mains)
+    entry_points={"console_scripts": [
+        "priormap-generate = scenes.cli:main",
+        "priormap-reconstruct = engine.cli.reconstruct:main",
+        "priormap-evaluate = engine.cli.evaluate:main",
+        "priormap-build-library = engine.cli.build_library:main",
+        "priormap-benchmark = engine.cli.benchmark:main",
+    ]},
 )

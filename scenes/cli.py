@@ -1,11 +1,15 @@
-"""Command line of tools/generate_scene.py (kept here so tests reach it)."""
+"""`priormap-generate --preset NAME --out DIR` (`tools/generate_scene.py`): render a synthetic scene."""
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import sys
 
+from scenes.generator import GenerationConfig, generate
+from scenes.layout import PlacementError
+from scenes.model import ModelConfig
 from scenes.noise import NoiseConfig
+from scenes.spec import SpecError
 from scenes.trajectory import KINDS, TrajectoryConfig
 
 NOISE_FLAGS = {
@@ -23,7 +27,6 @@ NOISE_FLAGS = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="generate_scene.py",
         description="Render a synthetic RGB-D scene with MuJoCo: RGB, depth (uint16 mm), instance and class "
                     "masks, camera poses (traj_w_c.txt, OpenCV T_wc) and GT meshes, in the vMAP Replica layout "
                     "plus scene.json per sequence.")
@@ -31,13 +34,14 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--preset", help="preset name from scenes/presets/ (smoke, tabletop, room)")
     source.add_argument("--spec", help="path to a scene spec JSON file (format: scenes/spec.py)")
     parser.add_argument("--out", required=True, help="output folder (created; existing files are overwritten)")
-    parser.add_argument("--frames", type=int, default=300, help="frames per sequence (default 300)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed; same seed -> same bytes (default 0)")
+    parser.add_argument("--frames", type=int, default=300, help="frames per sequence, count (default 300)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed, integer; same seed -> same bytes (default 0)")
     parser.add_argument("--width", type=int, default=640, help="image width, pixels (default 640)")
     parser.add_argument("--height", type=int, default=480, help="image height, pixels (default 480)")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate, Hz (default 30)")
     parser.add_argument("--sequences", type=int, default=1,
-                        help="sequences of the original arrangement seq0..seqN-1, each its own trajectory (default 1)")
+                        help="sequences of the original arrangement seq0..seqN-1, each its own trajectory, count "
+                             "(default 1)")
     parser.add_argument("--rearranged", action="store_true",
                         help="also render seq<N>_rearranged after some objects moved (GT in meshes_rearranged/)")
     parser.add_argument("--trajectory", choices=KINDS, default="walk",
@@ -63,11 +67,6 @@ def noise_from_args(args: argparse.Namespace) -> NoiseConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from scenes.generator import GenerationConfig, generate
-    from scenes.layout import PlacementError
-    from scenes.model import ModelConfig
-    from scenes.spec import SpecError
-
     args = build_parser().parse_args(argv)
     config = GenerationConfig(
         frames=args.frames, seed=args.seed, width=args.width, height=args.height, fps=args.fps,

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from scenes import assets
 from scenes.spec import ObjectSpec, SceneSpec
 
 PLACEMENT_TRIES = 400
@@ -165,8 +166,6 @@ def object_support(obj: SceneObject) -> Support:
 
 def build_objects(spec: SceneSpec, seed: int) -> list[SceneObject]:
     """Instantiate every object's asset (seeded per object) and place all of them."""
-    from scenes import assets
-
     objects = []
     for index, obj_spec in enumerate(spec.objects):
         rng = np.random.default_rng([seed, 10, index])
@@ -262,8 +261,6 @@ def place(obj: SceneObject, spec: SceneSpec, others: list[SceneObject], rng: np.
 
 def choose_moved(spec: SceneSpec, objects: list[SceneObject], seed: int) -> list[str]:
     """Names of the objects that move in the rearranged variant: the spec's list plus random tabletop ones."""
-    from scenes import assets
-
     supports = {o.spec.on for o in objects}
     named = list(spec.rearrange.move)
     candidates = [o.name for o in objects if o.name not in supports and o.name not in named

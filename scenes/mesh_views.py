@@ -13,8 +13,9 @@ face is drawn only where its vertices run counter-clockwise on screen, i.e. wher
 normal faces the camera): depth, mask and colour then hold front faces only, and a camera behind a
 sheet sees through it. Closed meshes render two-sided (a flipped face would otherwise leave a hole).
 
-Engine code never imports this module (DESIGN layout): tools pass it to `engine.library.build`
-wrapped in `engine.library.views.ImageRendererAdapter`.
+Engine core never imports this module (docs/conventions.md): `engine.benchmarks.scene_data` passes
+it to `engine.library.build` wrapped in `engine.library.views.ImageRendererAdapter`. mujoco is
+imported inside the functions that render (it is optional on the GPU machine).
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from scenes.model import add_lights, add_textured_mesh
+from scenes.render import SceneRenderer
 
 MESH_KEY = 1
 """Name suffix of the mesh, texture and material of the rendered object (`mesh_1`, ...)."""
@@ -111,8 +113,6 @@ class MeshViewRenderer:
     def render(self, T_wc: np.ndarray, intrinsics) -> MeshImages:
         """The mesh seen from camera pose T_wc (OpenCV axes, camera -> mesh frame) through `intrinsics`
         (fx, fy, cx, cy in pixels, integer pixel centres; width, height)."""
-        from scenes.render import SceneRenderer
-
         T_wc = np.asarray(T_wc, np.float64)
         if T_wc.shape != (4, 4) or not np.isfinite(T_wc).all():
             raise ValueError(f"{self.name}: T_wc must be a finite 4x4 pose, got shape {T_wc.shape}")

@@ -1,8 +1,9 @@
 """MuJoCo model of a composed scene (MjSpec), physics settling, and GT meshes from the compiled model.
 
-Facts this relies on (DESIGN §4): MjSpec mesh texcoords take v = 0 at the image top, so OBJ/trimesh
-UVs go in as (u, 1 - v); walls and floor are planes; MuJoCo recentres meshes internally, so GT
-meshes are read back from the compiled model (mesh_vert + geom_xpos/xmat), never from the inputs.
+Facts this relies on (docs/conventions.md, "MuJoCo"): MjSpec mesh texcoords take v = 0 at the image
+top, so OBJ/trimesh UVs go in as (u, 1 - v); walls and floor are planes; MuJoCo recentres meshes
+internally, so GT meshes are read back from the compiled model (mesh_vert + geom_xpos/xmat), never
+from the inputs. mujoco is imported inside functions: it is optional on the GPU machine.
 """
 from __future__ import annotations
 

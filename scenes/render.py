@@ -5,6 +5,7 @@ Two draws per frame with one renderer and reused buffers: a lit RGB draw, and a 
 materials; docs/conventions.md). The camera pose is written straight into MjData's camera, so nothing is
 recompiled per frame. Any pinhole intrinsics (fx != fy, off-centre principal point) can be rendered
 by overwriting the OpenGL frustum MuJoCo derives from the camera's fovy (`set_pinhole_frustum`).
+mujoco is imported inside the functions that render: it is optional on the GPU machine.
 """
 from __future__ import annotations
 

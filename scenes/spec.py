@@ -38,6 +38,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from scenes import assets
+
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
 _OBJECT_KEYS = {"name", "category", "mesh", "texture", "scale", "count", "on", "position", "region", "yaw_deg"}
@@ -123,8 +125,6 @@ def load_spec(source: str | os.PathLike | dict) -> SceneSpec:
 
 
 def parse_spec(data: Any, *, origin: str, base_dir: Path, default_name: str) -> SceneSpec:
-    from scenes import assets
-
     def fail(field: str, message: str) -> SpecError:
         return SpecError(f"{origin}: {field}: {message}")
 

@@ -1,11 +1,6 @@
 #!/usr/bin/env python3
-"""Evaluate a reconstruction run: `python tools/evaluate.py runs/tabletop --gt data/tabletop [--help]`."""
-import os
-import sys
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from engine.evaluation.cli import main  # noqa: E402
+"""Evaluate a reconstruction run against the ground truth (`priormap-evaluate`); `--help` lists every flag."""
+from engine.cli.evaluate import main
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    raise SystemExit(main())

@@ -67,13 +67,13 @@ def background_ms_per_frame(sequence_dir, config, frames: int, warmup_frames: in
 
 
 def columns(thresholds_m) -> list[tuple[str, str]]:
-    from engine.benchmarks.quality import metric_columns
+    from engine.benchmarks.summary import metric_columns
 
     return metric_columns(thresholds_m) + [("background_ms_per_frame", "bg ms/frame"), ("parameters", "parameters")]
 
 
 def markdown_table(result: dict) -> str:
-    from engine.benchmarks.quality import format_cell
+    from engine.benchmarks.summary import format_cell
 
     cols = columns(result["evaluation"]["thresholds_m"])
     lines = ["| background.model | " + " | ".join(header for _, header in cols) + " |",
@@ -125,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from kernels.common.atomic_io import write_json, write_text
     from engine.backend import select
-    from engine.benchmarks.quality import ensure_scene
+    from engine.benchmarks.scene_data import ensure_scene
     from engine.config import ConfigError, load_config
     from engine.datasets import DatasetError
     from engine.evaluation.config import EvaluationConfig

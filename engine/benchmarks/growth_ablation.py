@@ -3,7 +3,7 @@
 Runs the mapper twice on one sequence (grids interpolated into the grown box, or re-initialised:
 `objects.reinitialise_on_growth`), with intermediate meshes every `--mesh-every` frames, and
 plots the completion ratio at 1 cm on the parts seen so far around every box growth (paper §4.3,
-figure "grid interpolation"); protocol in `engine.evaluation.ablation`. Writes
+figure "grid interpolation"); protocol and evaluation in `engine.evaluation.ablation`. Writes
 
     <out>/ablation.json   per-offset mean / median / 20th / 80th percentile of each variant,
                           the per-object curves and the growth events
@@ -16,13 +16,46 @@ The input is `--dataset SEQUENCE` or a generated preset (`--scene`, reused when 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
+from typing import Callable
+
+from engine.benchmarks.scene_data import ensure_scene
+from engine.benchmarks.summary import mapper_config
+from engine.config import ConfigError, MapperConfig
+from engine.datasets import DatasetError, open_sequence
+from engine.evaluation.ablation import GrowthAblationConfig, evaluate_ablation, markdown_table, write_outputs
+from engine.evaluation.metrics import EvaluationError
+from engine.run import RunError, reconstruct
+from kernels.common.errors import BackendUnavailable
+
+VARIANTS = {"interpolate": False, "reinitialise": True}
+"""Variant name -> value of `objects.reinitialise_on_growth`."""
+
+
+def run_growth_ablation(dataset: str | Path, out_dir: str | Path, base_config: MapperConfig, *,
+                        config: GrowthAblationConfig = GrowthAblationConfig(), frames: int | None = None,
+                        progress: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Run the mapper once per variant into `out_dir/<variant>`, evaluate (`engine.evaluation.ablation`),
+    write the outputs into `out_dir`; returns the ablation dict. `base_config`'s
+    `objects.reinitialise_on_growth` and `meshing.every_n_frames` are set here."""
+    out_dir = Path(out_dir)
+    runs = {}
+    for name, reinitialise in VARIANTS.items():
+        variant_config = dataclasses.replace(
+            base_config, objects=dataclasses.replace(base_config.objects, reinitialise_on_growth=reinitialise),
+            meshing=dataclasses.replace(base_config.meshing, every_n_frames=config.mesh_every))
+        log(f"mapping with grids {'re-initialised' if reinitialise else 'interpolated'} at box growth")
+        reconstruct(dataset, out_dir / name, config=variant_config, method="ours", frames=frames, progress=progress,
+                    log=log)
+        runs[name] = out_dir / name
+    result = evaluate_ablation(runs, open_sequence(dataset).path, config, progress=log)
+    result["paths"] = {k: str(v) for k, v in write_outputs(result, out_dir).items()}
+    return result
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from engine.evaluation.ablation import GrowthAblationConfig
-
     defaults = GrowthAblationConfig()
     parser = argparse.ArgumentParser(prog="tools/benchmark.py quality --ablation-growth", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -56,14 +89,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from engine.benchmarks.quality import ensure_scene, mapper_config
-    from engine.config import ConfigError
-    from engine.datasets import DatasetError
-    from engine.evaluation.ablation import GrowthAblationConfig, markdown_table, run_growth_ablation
-    from engine.evaluation.metrics import EvaluationError
-    from engine.run import RunError
-    from kernels.common.errors import BackendUnavailable
-
     args = build_parser().parse_args(argv)
     log = lambda message: print(message, file=sys.stderr)
     try:

@@ -3,8 +3,9 @@
 The paper's Tables 1-3 on generated scenes. Per scene preset: two trajectories of one arrangement
 (seq0, seq1) and a rearranged variant (seq2_rearranged) are generated (or reused); then
 
-* a mesh library is built from the scene's canonical meshes (`tools/build_library.py meshes`);
-* seq0 is mapped from scratch and turned into a prior-video library (`tools/build_library.py run`);
+* a mesh library is built from the scene's canonical meshes (`engine.library.populate`, as
+  `priormap-build-library meshes`);
+* seq0 is mapped from scratch and turned into a prior-video library (as `priormap-build-library run`);
 * seq1 (the second trajectory) is mapped once per row: from scratch; with the mesh library (auto
   retrieval & registration, GT retrieval & registration, without keyframe synthesis, fixed
   models); with the video library (the same variants); the rearranged sequence with each library;
@@ -19,13 +20,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from engine.benchmarks.scene_data import ensure_scene, mujoco_renderer_factory
+from engine.benchmarks.summary import columns, format_cell, mapper_config, summary_row
+from engine.config import load_config
+from engine.datasets import open_sequence
+from engine.evaluation.config import EvaluationConfig
+from engine.evaluation.report import write_outputs
+from engine.evaluation.run import evaluate_run
+from engine.library.descriptor import make_descriptor
+from engine.library.fit import FitConfig, MeshFitConfig
+from engine.library.from_run import RunEntryConfig
+from engine.library.matching import GroundTruthMatcher, judge_match
+from engine.library.populate import add_mesh_entries, add_run_entries
+from engine.library.store import Library
+from engine.run import reconstruct
+from kernels.common.atomic_io import write_json, write_text
 
 ROWS = {
     # name: (library, overrides of config.priors, sequence)
@@ -44,36 +57,25 @@ ROWS = {
 }
 
 
-def ensure_scene(preset: str, data_dir: Path, *, frames: int, width: int, height: int, seed: int, log) -> Path:
-    """Scene folder with seq0, seq1 and seq2_rearranged, generated unless present."""
-    folder = Path(data_dir) / f"{preset}_{width}x{height}_{frames}f_seed{seed}_2seq_rearranged"
-    if (folder / "seq2_rearranged" / "scene.json").is_file():
-        log(f"reusing {folder}")
-        return folder
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from scenes.generator import generate_scene
-
-    log(f"generating {preset}: 2 trajectories + rearranged, {frames} frames at {width}x{height} -> {folder}")
-    generate_scene(preset, folder, frames=frames, seed=seed, width=width, height=height, sequences=2,
-                   rearranged=True, progress=False)
-    return folder
+def build_mesh_library(scene_dir: Path, library_dir: Path, args, fit_config_path: Path, log) -> None:
+    """The mesh library of a generated scene: its canonical meshes, rendered with MuJoCo and fitted."""
+    log(f"building the mesh library {library_dir} from {scene_dir / 'seq0'}")
+    mapper = load_config(fit_config_path, backend=args.backend, seed=args.seed)
+    config = MeshFitConfig(views=args.library_views, image_size=args.library_size,
+                           fit=FitConfig(steps=args.library_steps, rays_per_step=args.library_rays, seed=args.seed,
+                                         mapper=mapper))
+    add_mesh_entries(Library(library_dir), [str(scene_dir / "seq0")], config, make_descriptor("handcrafted"),
+                     mujoco_renderer_factory)
 
 
-def _tool(*arguments: str, log) -> None:
-    command = [sys.executable, str(ROOT / "tools" / "build_library.py"), *arguments, "--no-progress"]
-    log("$ " + " ".join(command))
-    completed = subprocess.run(command, capture_output=True, text=True)
-    if completed.returncode != 0:
-        raise RuntimeError(f"{' '.join(command)} failed:\n{completed.stdout}\n{completed.stderr}")
+def build_video_library(run_dir: Path, library_dir: Path, backend: str, log) -> None:
+    """The prior-video library of a finished run: every object model it holds."""
+    log(f"building the video library {library_dir} from {run_dir}")
+    add_run_entries(Library(library_dir), run_dir, RunEntryConfig(backend=backend), make_descriptor("handcrafted"))
 
 
 def rr_scores(run_dir: Path, library_dir: Path, sequence_dir: Path, add_s_m: float) -> dict:
     """Retrieval / registration correctness of every object of a run with priors (priors.json)."""
-    from engine.datasets import open_sequence
-    from engine.library.matching import GroundTruthMatcher, judge_match
-    from engine.library.store import Library
-
     report = json.loads((run_dir / "priors.json").read_text())
     entries = Library(library_dir, create=False).load_all()
     by_name = {entry.name: entry for entry in entries}
@@ -101,8 +103,6 @@ def rr_scores(run_dir: Path, library_dir: Path, sequence_dir: Path, add_s_m: flo
 
 
 def markdown_table(result: dict) -> str:
-    from engine.benchmarks.quality import columns, format_cell
-
     cols = columns(result["evaluation"]["thresholds_m"])
     extra = [("initialised_pct", "initialised %"), ("retrieval_correct_pct", "right entry %"),
              ("rr_correct_pct", "right entry + pose %")]
@@ -150,13 +150,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from kernels.common.atomic_io import write_json, write_text
-    from engine.benchmarks.quality import mapper_config, summary_row
-    from engine.evaluation.config import EvaluationConfig
-    from engine.evaluation.report import write_outputs
-    from engine.evaluation.run import evaluate_run
-    from engine.run import reconstruct
-
     args = build_parser().parse_args(argv)
     rows = [name.strip() for name in args.rows.split(";") if name.strip()]
     unknown = [name for name in rows if name not in ROWS]
@@ -177,32 +170,26 @@ def main(argv: list[str] | None = None) -> int:
               "scenes": {}, "runs": {}}
     for scene in [s.strip() for s in args.scenes.split(",") if s.strip()]:
         folder = ensure_scene(scene, args.data, frames=args.frames, width=args.width, height=args.height,
-                              seed=args.seed, log=log)
+                              seed=args.seed, sequences=2, rearranged=True, log=log).parent
         sequences = {"seq0": folder / "seq0", "seq1": folder / "seq1", "rearranged": folder / "seq2_rearranged"}
         libraries = {"mesh": args.out / scene / "library_mesh", "video": args.out / scene / "library_video"}
         needed = {ROWS[name][0] for name in rows} - {None}
         started = time.perf_counter()
         if "mesh" in needed and not libraries["mesh"].is_dir():
-            _tool("meshes", str(folder / "seq0"), "--out", str(libraries["mesh"]), "--views", str(args.library_views),
-                  "--size", str(args.library_size), "--steps", str(args.library_steps), "--rays",
-                  str(args.library_rays), "--seed", str(args.seed), "--config", str(lr_config),
-                  "--backend", args.backend, log=log)
+            build_mesh_library(folder, libraries["mesh"], args, lr_config, log)
         mesh_library_s = time.perf_counter() - started
         started = time.perf_counter()
         if "video" in needed and not libraries["video"].is_dir():
             source_run = args.out / scene / "seq0_from_scratch"
             reconstruct(sequences["seq0"], source_run, config=base, progress=False, log=log)
-            _tool("run", str(source_run), "--out", str(libraries["video"]), "--backend", args.backend, log=log)
+            build_video_library(source_run, libraries["video"], args.backend, log)
         video_library_s = time.perf_counter() - started
         result["scenes"][scene], result["runs"][scene] = {}, {"mesh_library_s": mesh_library_s,
                                                               "video_library_s": video_library_s}
         for name in rows:
             library, overrides, sequence_key = ROWS[name]
-            config = mapper_config(args.preset, None, args.backend, args.seed)
-            if library is not None:
-                config.priors.library = str(libraries[library].resolve())
-                for key, value in overrides.items():
-                    setattr(config.priors, key, value)
+            priors = {} if library is None else {"library": str(libraries[library].resolve()), **overrides}
+            config = mapper_config(args.preset, None, args.backend, args.seed, priors=priors)
             run_dir = args.out / scene / name.replace(":", "").replace(",", "").replace(" ", "_")
             log(f"{scene}: {name} -> {run_dir}")
             run = reconstruct(sequences[sequence_key], run_dir, config=config, progress=False, log=log)

@@ -1,9 +1,10 @@
 """`tools/benchmark.py quality`: reconstruction quality of ours and the object TSDF baseline.
 
 For each scene preset (default tabletop and room): generate the sequence with the MuJoCo scene
-generator, or reuse it when `<data>/<preset>_<W>x<H>_<N>f_seed<S>/seq0/scene.json` exists; run
-ours and TSDF on it; evaluate both (`engine.evaluation.run.evaluate_run`, surface protocol, object
-level); print one table with both methods side by side and save it as JSON and Markdown:
+generator, or reuse it when `<data>/<preset>_<W>x<H>_<N>f_seed<S>/seq0/scene.json` exists
+(`engine.benchmarks.scene_data`); run ours and TSDF on it; evaluate both
+(`engine.evaluation.run.evaluate_run`, surface protocol, object level); print one table with both
+methods side by side and save it as JSON and Markdown:
 
     <out>/quality.json, <out>/quality.md
     <out>/<scene>/<method>/                the run folders (meshes, timings.json, ...)
@@ -11,7 +12,6 @@ level); print one table with both methods side by side and save it as JSON and M
 
 Defaults (60 frames at 320x240, `--preset fast`) keep a 2-core CPU run of both scenes within tens
 of minutes; `--preset paper --backend gpu` with more frames and 640x480 is the real benchmark.
-This module imports the scene generator (MuJoCo) only when a scene has to be generated.
 
 `tools/benchmark.py quality --ablation-growth [...]` runs the grid-interpolation ablation instead
 (`engine.benchmarks.growth_ablation`, its own flags).
@@ -23,83 +23,20 @@ import sys
 import time
 from pathlib import Path
 
+from engine.benchmarks import growth_ablation
+from engine.benchmarks.scene_data import ensure_scene
+from engine.benchmarks.summary import columns, format_cell, mapper_config, summary_row
+from engine.config import ConfigError
+from engine.datasets import DatasetError
+from engine.evaluation.config import EvaluationConfig
+from engine.evaluation.metrics import EvaluationError
+from engine.evaluation.report import write_outputs
+from engine.evaluation.run import evaluate_run
+from engine.run import RunError, reconstruct
+from kernels.common.atomic_io import write_json, write_text
+from kernels.common.errors import BackendUnavailable
+
 METHODS = ("ours", "tsdf")
-PARTS = ("seen", "whole")
-
-
-def scene_folder(data_dir: Path, preset: str, width: int, height: int, frames: int, seed: int) -> Path:
-    return Path(data_dir) / f"{preset}_{width}x{height}_{frames}f_seed{seed}"
-
-
-def ensure_scene(preset: str, data_dir: str | Path, *, frames: int, width: int, height: int, seed: int,
-                 log=print) -> Path:
-    """The sequence folder of `preset` at these settings, generated unless already present."""
-    folder = scene_folder(Path(data_dir), preset, width, height, frames, seed)
-    sequence = folder / "seq0"
-    if (sequence / "scene.json").is_file():
-        log(f"reusing {sequence}")
-        return sequence
-    import os
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from scenes.generator import generate_scene
-
-    log(f"generating {preset}: {frames} frames at {width}x{height}, seed {seed} -> {folder}")
-    generate_scene(preset, folder, frames=frames, seed=seed, width=width, height=height, progress=False)
-    return sequence
-
-
-def mapper_config(preset: str, config_path: str | None, backend: str, seed: int):
-    from engine.config import load_config
-    return load_config(config_path, preset=None if preset == "paper" else preset, backend=backend, seed=seed)
-
-
-def summary_row(metrics: dict, timings: dict, thresholds_m) -> dict:
-    """The table's numbers of one run: object means (surface protocol) on seen and whole parts."""
-    from engine.evaluation.config import completion_ratio_key, threshold_label
-
-    row = {}
-    for part in PARTS:
-        mean = metrics["object_mean"]["surface"][part]
-        row[f"{part}_acc_cm"] = mean["acc_cm"]
-        row[f"{part}_comp_cm"] = mean["comp_cm"]
-        for threshold in thresholds_m:
-            row[f"{part}_cr_{threshold_label(threshold)}_pct"] = mean[completion_ratio_key(threshold)]
-    whole = metrics["object_mean"]["surface"]["whole"]
-    row["n_objects"], row["n_reconstructed"] = whole["n_objects"], whole["n_reconstructed"]
-    row["ms_per_frame"] = timings["mean"].get("total_ms")
-    return row
-
-
-def metric_columns(thresholds_m) -> list[tuple[str, str]]:
-    """(key, header) of the accuracy / completion / completion-ratio columns, seen then whole."""
-    from engine.evaluation.config import threshold_label
-
-    result = []
-    for part in PARTS:
-        result += [(f"{part}_acc_cm", f"{part} Acc cm"), (f"{part}_comp_cm", f"{part} Comp cm")]
-        result += [(f"{part}_cr_{threshold_label(t)}_pct", f"{part} CR {threshold_label(t)} %") for t in thresholds_m]
-    return result
-
-
-def columns(thresholds_m) -> list[tuple[str, str]]:
-    """(key, header) of the table's columns: metrics, time, objects reconstructed."""
-    return metric_columns(thresholds_m) + [("ms_per_frame", "ms/frame"), ("n_reconstructed", "objects rec./GT")]
-
-
-def format_cell(key: str, row: dict, integer_keys=("ms_per_frame",)) -> str:
-    """One table cell of a benchmark row: counts as 'n/N', times and counts as integers,
-    percentages with one decimal, distances with two; missing or NaN values as '—'."""
-    value = row.get(key)
-    if key == "n_reconstructed":
-        return f"{row['n_reconstructed']}/{row['n_objects']}"
-    if value is None or value != value:
-        return "—"
-    if key in integer_keys:
-        return f"{value:.0f}"
-    if "_cr_" in key or key.endswith("_pct"):
-        return f"{value:.1f}"
-    return f"{value:.2f}"
 
 
 def markdown_table(result: dict) -> str:
@@ -153,20 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--ablation-growth" in argv:
-        # tools/benchmark.py dispatches on fixed names; the ablation rides on this one.
-        from engine.benchmarks.growth_ablation import main as ablation_main
+        # the ablation's own subcommand (`growth_ablation`), reachable under this name as the README says
         argv.remove("--ablation-growth")
-        return ablation_main(argv)
-    from kernels.common.atomic_io import write_json, write_text
-    from engine.config import ConfigError
-    from engine.datasets import DatasetError
-    from engine.evaluation.config import EvaluationConfig
-    from engine.evaluation.metrics import EvaluationError
-    from engine.evaluation.report import write_outputs
-    from engine.evaluation.run import evaluate_run
-    from engine.run import RunError, reconstruct
-    from kernels.common.errors import BackendUnavailable
-
+        return growth_ablation.main(argv)
     args = build_parser().parse_args(argv)
     scenes = [name.strip() for name in args.scenes.split(",") if name.strip()]
     methods = [name.strip() for name in args.methods.split(",") if name.strip()]

@@ -11,22 +11,20 @@ import os
 import tempfile
 import time
 
+from scenes.generator import GenerationConfig, generate
+from scenes.model import ModelConfig
+from scenes.noise import NoiseConfig
+
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="benchmark.py scenes", description=__doc__)
     parser.add_argument("--preset", default="tabletop", help="preset name (default tabletop)")
-    parser.add_argument("--frames", type=int, default=40, help="frames of the long run (default 40)")
+    parser.add_argument("--frames", type=int, default=40, help="frames of the long run, count (default 40)")
     parser.add_argument("--width", type=int, default=640, help="image width, pixels (default 640)")
     parser.add_argument("--height", type=int, default=480, help="image height, pixels (default 480)")
     parser.add_argument("--no-shadows", action="store_true", help="render without shadows")
     parser.add_argument("--noise", action="store_true", help="with realistic sensor noise")
     args = parser.parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from scenes.generator import GenerationConfig, generate
-    from scenes.model import ModelConfig
-    from scenes.noise import NoiseConfig
-
     def run(frames: int) -> float:
         config = GenerationConfig(frames=frames, width=args.width, height=args.height,
                                   noise=NoiseConfig.realistic() if args.noise else NoiseConfig(),

@@ -12,6 +12,17 @@ import argparse
 import time
 
 import numpy as np
+import trimesh
+import warp as wp
+from rich.console import Console
+from rich.table import Table
+
+from kernels.common.camera import Intrinsics, image_rays
+from kernels.common.errors import BackendUnavailable
+from kernels.warp.culling import VisibilityAccumulator
+from kernels.warp.pointcloud import ObjectCloudConfig, ObjectClouds
+from kernels.warp.reprojection import reprojection_check_labels
+from kernels.warp.runtime import device
 
 
 def parse(argv):
@@ -23,7 +34,7 @@ def parse(argv):
     parser.add_argument("--height", type=int, default=480, help="image height (pixels)")
     parser.add_argument("--frames", type=int, default=12, help="timed frames after 3 warm-up frames (count)")
     parser.add_argument("--voxel-size", type=float, default=0.01, help="initial cloud voxel edge (metres)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sphere layout")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sphere layout (integer)")
     return parser.parse_args(argv)
 
 
@@ -39,9 +50,7 @@ def sphere_scene(objects: int, rng: np.random.Generator):
 
 def render(centres, radii, intrinsics, pose, width, height, wall=3.0):
     """Planar depth (metres) and instance ids (1..K) of spheres before a wall at z = wall (world)."""
-    v, u = np.mgrid[0:height, 0:width]
-    directions = np.stack([(u - intrinsics["cx"]) / intrinsics["fx"], (v - intrinsics["cy"]) / intrinsics["fy"],
-                           np.ones_like(u, float)], axis=-1).reshape(-1, 3) @ pose[:3, :3].T
+    directions = image_rays(intrinsics, height, width).reshape(-1, 3) @ pose[:3, :3].T
     origin = pose[:3, 3]
     best = (wall - origin[2]) / directions[:, 2]
     instance = np.zeros(len(directions), np.int32)
@@ -72,17 +81,6 @@ def main(argv) -> int:
     args = parse(argv)
     if args.objects < 1 or args.frames < 1:
         raise SystemExit("--objects and --frames must be >= 1")
-    import trimesh
-    import warp as wp
-    from rich.console import Console
-    from rich.table import Table
-
-    from kernels.warp.culling import VisibilityAccumulator
-    from kernels.warp.pointcloud import ObjectCloudConfig, ObjectClouds
-    from kernels.warp.reprojection import reprojection_check_labels
-    from kernels.common.errors import BackendUnavailable
-    from kernels.warp.runtime import device
-
     try:
         warp_device = device(args.backend)
     except BackendUnavailable as error:
@@ -91,7 +89,7 @@ def main(argv) -> int:
     rng = np.random.default_rng(args.seed)
     centres, radii = sphere_scene(args.objects, rng)
     focal = 0.5 * args.height / np.tan(np.radians(27.5))
-    intrinsics = dict(fx=focal, fy=focal, cx=args.width / 2 - 0.5, cy=args.height / 2 - 0.5)
+    intrinsics = Intrinsics(fx=focal, fy=focal, cx=args.width / 2 - 0.5, cy=args.height / 2 - 0.5)
     warmup = 3
     frames = [render(centres, radii, intrinsics, sway(f), args.width, args.height)
               for f in range(warmup + args.frames)]

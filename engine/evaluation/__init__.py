@@ -12,8 +12,8 @@ Import the pieces from their modules; the names below are the public API:
 - `engine.evaluation.visibility.SeenOracle` (seen-part culling over a video; `first_seen_groups`
   for "seen up to frame n")
 - `engine.evaluation.run.evaluate_run`, `engine.evaluation.report.write_outputs`
-- `engine.evaluation.ablation`: the grid-interpolation ablation (`run_growth_ablation`,
-  `evaluate_ablation`, `GrowthAblationConfig`)
+- `engine.evaluation.ablation`: evaluation of the grid-interpolation ablation's runs
+  (`evaluate_ablation`, `GrowthAblationConfig`; the runs: `engine.benchmarks.growth_ablation`)
 """
 from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import EvaluationError, mean_metrics, mesh_metrics

@@ -6,7 +6,8 @@ re-initialised (`objects.reinitialise_on_growth`).
 Protocol:
 
 1. the mapper runs twice on one sequence, identical but for `reinitialise_on_growth`, writing
-   intermediate meshes every `mesh_every` frames (`meshing.every_n_frames`;
+   intermediate meshes every `mesh_every` frames (`meshing.every_n_frames`; the runs are made by
+   `engine.benchmarks.growth_ablation`, this module only evaluates them;
    `<run>/meshes_frame_<n>/obj_<id>.ply` is the model after frames 0..n-1, `<run>/meshes/` after
    the last frame);
 2. every intermediate mesh of every object is evaluated on the parts *seen so far*: the GT and the
@@ -31,13 +32,15 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from matplotlib.figure import Figure
 
+from engine.datasets import open_sequence
 from engine.evaluation.config import completion_ratio_key, threshold_label
 from engine.evaluation.metrics import EvaluationError, PreparedMesh, surface_metrics
 from engine.evaluation.run import load_mesh, read_run_config, resolve_sequence_dir
+from engine.evaluation.visibility import SeenOracle
+from kernels.common.atomic_io import write_json, write_text, write_with
 
-VARIANTS = {"interpolate": False, "reinitialise": True}
-"""Variant name -> value of `objects.reinitialise_on_growth`."""
 SNAPSHOT_DIR = re.compile(r"^meshes_frame_(\d+)$")
 OBJECT_MESH = re.compile(r"^obj_(\d+)\.ply$")
 
@@ -152,9 +155,6 @@ def seen_completion_curves(run_dirs: dict[str, str | Path], gt_dir: str | Path,
     All runs must come from the same sequence: one culling pass serves them all. None: the
     object has no GT point seen by frame n, or does not exist yet.
     """
-    from engine.datasets import open_sequence
-    from engine.evaluation.visibility import SeenOracle
-
     say = progress or (lambda message: None)
     histories = {name: read_history(path) for name, path in run_dirs.items()}
     configs = {name: read_run_config(Path(path)) for name, path in run_dirs.items()}
@@ -269,13 +269,8 @@ def markdown_table(result: dict) -> str:
 
 def plot(result: dict, path: str | Path) -> None:
     """The paper's figure: median CR per offset with the 20-80 % band, a vertical line at the growth."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from kernels.common.atomic_io import write_with
-
-    figure, axis = plt.subplots(figsize=(6.0, 3.6))
+    figure = Figure(figsize=(6.0, 3.6))
+    axis = figure.subplots()
     for name, colour in zip(result["variants"], ("tab:blue", "tab:orange", "tab:green")):
         window = result["variants"][name]["window"]
         offsets = [o for o in result["offsets"] if window[str(o)]["n"]]
@@ -295,40 +290,13 @@ def plot(result: dict, path: str | Path) -> None:
     axis.set_title("grid interpolation vs re-initialisation at box growth")
     figure.tight_layout()
     write_with(Path(path), lambda tmp: figure.savefig(tmp, dpi=120, format="png"))
-    plt.close(figure)
 
 
 def write_outputs(result: dict, out_dir: str | Path) -> dict[str, Path]:
     """ablation.json, ablation.md, ablation.png in `out_dir` (atomic writes)."""
-    from kernels.common.atomic_io import write_json, write_text
-
     out_dir = Path(out_dir)
     paths = {"json": out_dir / "ablation.json", "markdown": out_dir / "ablation.md", "figure": out_dir / "ablation.png"}
     write_json(paths["json"], result)
     write_text(paths["markdown"], markdown_table(result))
     plot(result, paths["figure"])
     return paths
-
-
-def run_growth_ablation(dataset: str | Path, out_dir: str | Path, mapper_config, *,
-                        config: GrowthAblationConfig = GrowthAblationConfig(), frames: int | None = None,
-                        progress: bool = False, log: Callable[[str], None] = print) -> dict:
-    """Run the mapper once per variant into `out_dir/<variant>`, evaluate, write the outputs into
-    `out_dir`; returns the ablation dict. `mapper_config` is a `MapperConfig`; its
-    `objects.reinitialise_on_growth` and `meshing.every_n_frames` are set here."""
-    from engine.run import reconstruct
-
-    out_dir = Path(out_dir)
-    runs = {}
-    for name, reinitialise in VARIANTS.items():
-        variant_config = dataclasses.replace(
-            mapper_config, objects=dataclasses.replace(mapper_config.objects, reinitialise_on_growth=reinitialise),
-            meshing=dataclasses.replace(mapper_config.meshing, every_n_frames=config.mesh_every))
-        log(f"mapping with grids {'re-initialised' if reinitialise else 'interpolated'} at box growth")
-        reconstruct(dataset, out_dir / name, config=variant_config, method="ours", frames=frames, progress=progress,
-                    log=log)
-        runs[name] = out_dir / name
-    from engine.datasets import open_sequence
-    result = evaluate_ablation(runs, open_sequence(dataset).path, config, progress=log)
-    result["paths"] = {k: str(v) for k, v in write_outputs(result, out_dir).items()}
-    return result

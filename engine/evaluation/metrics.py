@@ -47,6 +47,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from engine.evaluation.config import completion_ratio_key
 
@@ -82,7 +83,7 @@ def sample_surface(mesh: trimesh.Trimesh, density_per_m2: float, seed: int,
 
 def point_to_surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     """Exact unsigned distance [N] (metres, float64) from each point to the nearest triangle of `mesh`."""
-    import open3d as o3d
+    import open3d as o3d  # optional on the GPU machine: imported where the distances are taken
 
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
@@ -98,8 +99,6 @@ def point_to_surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.n
 
 def nearest_point_distance(targets: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """Distance [N] from each query point to its nearest target point (KD-tree, as vMAP)."""
-    from scipy.spatial import cKDTree
-
     if len(queries) == 0:
         return np.zeros(0)
     distances, _ = cKDTree(np.asarray(targets, dtype=np.float64)).query(np.asarray(queries, dtype=np.float64))

@@ -3,8 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from kernels.common.atomic_io import write_json, write_text, write_with
+import numpy as np
+from matplotlib.figure import Figure
+
 from engine.evaluation.config import completion_ratio_key, threshold_label
+from kernels.common.atomic_io import write_json, write_text, write_with
 
 
 def _cell(value, digits: int = 2) -> str:
@@ -62,11 +65,6 @@ def markdown_tables(metrics: dict) -> str:
 
 def per_object_figure(metrics: dict, path: Path) -> None:
     """Bar charts per object: accuracy and completion (cm), completion ratios (%), surface protocol."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
     entries = sorted(metrics["objects"].items(), key=lambda item: int(item[0]))
     labels = [f"{k}\n{e['name']}" for k, e in entries]
     x = np.arange(len(entries))
@@ -75,7 +73,8 @@ def per_object_figure(metrics: dict, path: Path) -> None:
     def values(part: str, key: str) -> np.ndarray:
         return np.array([np.nan if e["surface"][part][key] is None else e["surface"][part][key] for _, e in entries])
 
-    figure, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.6 * len(entries) + 2), 7), sharex=True)
+    figure = Figure(figsize=(max(6.0, 0.6 * len(entries) + 2), 7))
+    axes = figure.subplots(2, 1, sharex=True)
     width = 0.2
     bars = [("seen", "acc_cm", "seen accuracy"), ("seen", "comp_cm", "seen completion"),
             ("whole", "acc_cm", "whole accuracy"), ("whole", "comp_cm", "whole completion")]
@@ -96,7 +95,6 @@ def per_object_figure(metrics: dict, path: Path) -> None:
     figure.suptitle(f"per-object metrics (surface protocol), method {metrics.get('method')}")
     figure.tight_layout()
     write_with(path, lambda tmp: figure.savefig(tmp, dpi=120, format="png"))
-    plt.close(figure)
 
 
 def write_outputs(metrics: dict, out_dir: str | Path) -> dict[str, Path]:

@@ -24,7 +24,10 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
+from engine.datasets import open_sequence
+from engine.datasets.scene_json import read_scene_json
 from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import (PROTOCOLS, EvaluationError, PreparedMesh, all_metrics, has_surface,
                                        mean_metrics)
@@ -95,7 +98,6 @@ def reconstructed_object_paths(run_dir: Path) -> dict[int, Path]:
 def _scene_mesh_path(sequence) -> Path | None:
     path = getattr(sequence, "scene_mesh", None)
     if path is None and (Path(sequence.path) / "scene.json").is_file():
-        from engine.datasets.scene_json import read_scene_json
         path = read_scene_json(Path(sequence.path) / "scene.json").scene_mesh
     return None if path is None else Path(path)
 
@@ -104,8 +106,6 @@ def background_gt_mesh(scene: trimesh.Trimesh, objects: list[trimesh.Trimesh],
                        tolerance_m: float = 1e-5) -> trimesh.Trimesh | None:
     """The GT scene minus its objects: faces of `scene` not all of whose vertices are object-mesh
     vertices (the generator writes scene.ply as the objects' meshes plus floor and walls)."""
-    from scipy.spatial import cKDTree
-
     object_vertices = np.concatenate([np.asarray(mesh.vertices) for mesh in objects]) if objects else np.zeros((0, 3))
     if len(object_vertices) == 0:
         return scene
@@ -130,8 +130,6 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
 
     `progress(message)`, if given, is called with a line before each stage.
     """
-    from engine.datasets import open_sequence
-
     say = progress or (lambda message: None)
     run_dir = Path(run_dir)
     run_config = read_run_config(run_dir)

@@ -17,6 +17,9 @@ from typing import Iterable, Sequence as SequenceType
 
 import numpy as np
 
+from kernels.warp import runtime
+from kernels.warp.culling import VisibilityAccumulator
+
 NEVER = np.iinfo(np.int64).max
 """`first_seen_groups` value of a point that no used frame sees."""
 
@@ -74,9 +77,6 @@ class SeenOracle:
         return self._stream(groups, track_first=True)
 
     def _stream(self, groups, track_first: bool) -> list[list[np.ndarray]]:
-        from kernels.warp import runtime
-        from kernels.warp.culling import VisibilityAccumulator
-
         prepared = []
         for point_sets, tau_m in groups:
             sizes = [len(p) for p in point_sets]

@@ -10,6 +10,8 @@ import argparse
 import sys
 
 import numpy as np
+from rich.console import Console
+from rich.table import Table
 
 from engine.library.store import Library, LibraryEntry, LibraryError
 
@@ -29,9 +31,6 @@ def _row(entry: LibraryEntry) -> list[str]:
 
 
 def _print_table(rows: list[list[str]], problems: list[tuple[str, str]]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     table = Table(title="object library")
     for column in ("name", "category", "provenance", "points", "views", "descriptor dim"):
         table.add_column(column)

@@ -18,7 +18,11 @@ import warnings
 
 import numpy as np
 
+from engine.config import load_config
+from engine.datasets import DatasetError, open_sequence
 from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, judge_match
+from engine.library.store import Library, LibraryError
+from kernels.common.atomic_io import write_json
 
 
 @dataclasses.dataclass
@@ -120,11 +124,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from kernels.common.atomic_io import write_json
-    from engine.config import load_config
-    from engine.datasets import DatasetError, open_sequence
-    from engine.library.store import Library, LibraryError
-
     args = build_parser().parse_args(argv)
     try:
         entries = Library(args.library, create=False).load_all()

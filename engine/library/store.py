@@ -31,6 +31,7 @@ import re
 import shutil
 import tempfile
 import warnings
+import importlib.metadata
 from pathlib import Path
 from typing import Iterable
 
@@ -59,11 +60,9 @@ class LibraryWarning(UserWarning):
 
 def priormap_version() -> str:
     """Installed priormap version, or 'unknown' when running from a source tree that is not installed."""
-    from importlib import metadata
-
     try:
-        return metadata.version("priormap")
-    except metadata.PackageNotFoundError:
+        return importlib.metadata.version("priormap")
+    except importlib.metadata.PackageNotFoundError:
         return "unknown"
 
 
@@ -252,9 +251,9 @@ class LibraryEntry:
             check_rigid(pose, f"{where} keyframe_poses[{index}]")
         self.keyframe_intrinsics = tuple(self.keyframe_intrinsics)
         if len(self.keyframe_intrinsics) != len(self.keyframe_poses) or not all(
-                isinstance(k, Intrinsics) for k in self.keyframe_intrinsics):
-            raise ValueError(f"{where}: need one Intrinsics per keyframe pose ({len(self.keyframe_poses)}), "
-                             f"got {len(self.keyframe_intrinsics)}")
+                isinstance(k, Intrinsics) and k.width is not None for k in self.keyframe_intrinsics):
+            raise ValueError(f"{where}: need one Intrinsics with its image size per keyframe pose "
+                             f"({len(self.keyframe_poses)}), got {len(self.keyframe_intrinsics)}")
         self.descriptor = _float_array(self.descriptor, f"{where} descriptor", ndim=1)
         if self.descriptor.size == 0 or not np.any(self.descriptor):
             raise ValueError(f"{where}: descriptor is empty or all zero")

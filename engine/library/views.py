@@ -1,13 +1,15 @@
 """Views of textured meshes for the library: the `ViewRenderer` interface and a ray-cast renderer.
 
 `engine.library.build` renders mesh views through a `MeshRendererFactory`, injected by the caller.
-`tools/build_library.py` passes the MuJoCo renderer (`scenes.mesh_views`, wrapped in
-`ImageRendererAdapter`), which draws objects with the generator's lights and materials, as they
-look in the videos. `RaycastRenderer` (open3d RaycastingScene, CPU) stays because engine code may
-not import MuJoCo (DESIGN layout): it is the default of engine-side callers (`retrieval_study`) and
-gives engine tests exact synthetic frames without OpenGL. Its shading is view-independent on
-purpose (a fixed directional light in the scene frame plus ambient), so an object keeps its
-colours from every viewpoint, as with MuJoCo's head light off (DESIGN §4).
+`priormap-build-library` passes the MuJoCo renderer (`scenes.mesh_views`, wrapped in
+`ImageRendererAdapter` by `engine.benchmarks.scene_data`), which draws objects with the generator's
+lights and materials, as they look in the videos. `RaycastRenderer` (open3d RaycastingScene, CPU)
+stays because engine core may not import scenes or MuJoCo (docs/conventions.md): it is the default
+of engine-side callers (`retrieval_study`) and gives engine tests exact synthetic frames without
+OpenGL. Its shading is view-independent on purpose (a fixed directional light in the scene frame
+plus ambient), so an object keeps its colours from every viewpoint, as with MuJoCo's head light off.
+
+open3d is imported inside the functions that ray-cast: it is optional on the GPU machine.
 
 Open surfaces (`is_open_surface`) are rendered one-sided by both renderers (paper, supplementary:
 "use normal information to only retain one side of the surface"): a face is seen only from the
@@ -19,6 +21,7 @@ import dataclasses
 from typing import Callable, Protocol
 
 import numpy as np
+import trimesh
 
 from kernels.common.camera import Intrinsics, check_rigid, look_at, pixel_rays
 
@@ -58,8 +61,6 @@ The renderer's `close()`, when it has one, is called after the views are rendere
 def is_open_surface(mesh) -> bool:
     """True when the triangle mesh is not a closed surface once seam duplicates (vertices at the same
     position, split for their UVs) are merged: some edge does not join exactly two faces."""
-    import trimesh
-
     merged = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), process=False)
     merged.merge_vertices(merge_tex=True, merge_norm=True)
     return not merged.is_watertight

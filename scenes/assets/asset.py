@@ -5,6 +5,7 @@ import dataclasses
 
 import numpy as np
 import trimesh
+from PIL import Image
 
 
 @dataclasses.dataclass
@@ -53,8 +54,6 @@ class Asset:
 
     def textured_mesh(self) -> trimesh.Trimesh:
         """A copy carrying uv + texture as trimesh visuals, e.g. to export an OBJ/GLB for viewing."""
-        from PIL import Image
-
         mesh = self.mesh.copy()
         mesh.visual = trimesh.visual.TextureVisuals(uv=self.uv, image=Image.fromarray(self.texture))
         return mesh

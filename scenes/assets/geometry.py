@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from .textures import Canvas, to_uint8
+from .textures import Canvas, to_uint8, value_noise
 
 # A material paints its tile: (canvas) -> float RGB [side, side, 3]. Parts sharing one Material
 # object share one atlas tile.
@@ -247,8 +247,6 @@ def blob(rng: np.random.Generator, radii, material: Material, roughness: float =
     Displacement is smooth 3D value noise sampled on the unit sphere, so the blob stays star-shaped
     (no self-intersection) for ``roughness`` < 1.
     """
-    from .textures import value_noise
-
     eta = np.linspace(-np.pi / 2, np.pi / 2, rows + 1)[:, None]
     omega = 2.0 * np.pi * np.arange(segments)[None, :] / segments
     unit = np.stack(np.broadcast_arrays(np.cos(eta) * np.cos(omega), np.cos(eta) * np.sin(omega),

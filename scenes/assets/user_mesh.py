@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 
+import imageio.v3 as iio
 import numpy as np
 import trimesh
 
@@ -116,7 +117,6 @@ def load_user_mesh(path, texture_path=None, scale: float = 1.0, category: str = 
     if texture_path is not None:
         if not has_uv:
             raise ValueError(f"user mesh {path!r}: has no UV coordinates to map texture {texture_path!r}")
-        import imageio.v3 as iio
         try:
             texture = _as_rgb(iio.imread(os.fspath(texture_path)), f"texture {texture_path!r}")
         except (OSError, ValueError) as error:

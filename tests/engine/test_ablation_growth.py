@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.evaluation.ablation import (GrowthAblationConfig, RunHistory, aligned_values, read_history,
-                                        run_growth_ablation, summarise)
+from engine.benchmarks.growth_ablation import run_growth_ablation
+from engine.evaluation.ablation import GrowthAblationConfig, RunHistory, aligned_values, read_history, summarise
 from engine.evaluation.metrics import EvaluationError
 from kernels.common.atomic_io import write_json
 from kernels.common.camera import Intrinsics, look_at

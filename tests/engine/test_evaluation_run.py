@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from kernels.common.atomic_io import write_json
-from engine.evaluation.cli import main as evaluate_main
+from engine.cli.evaluate import main as evaluate_main
 from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import EvaluationError
 from engine.evaluation.run import evaluate_run

@@ -1,11 +1,10 @@
-"""Library building: fitting a model to known views, `tools/build_library.py meshes` and `... run`.
+"""Library building: fitting a model to known views, `priormap-build-library meshes` and `... run`.
 
 Tiny settings throughout (6 views of 64x64, tens of steps, a few hundred rays): the tests check the
 plumbing and the frames, not the paper's fit quality.
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,24 +12,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from kernels.common.camera import Intrinsics
+from engine.cli.build_library import main as build_library_main
 from engine.config import load_config
 from engine.library.fit import FitConfig, FitView, fit_object, mesh_sources, views_from_rendered
 from engine.library.store import Library
 from engine.library.views import RaycastRenderer, orbit_poses
 from engine.objects import cube_transform
+from kernels.common.camera import Intrinsics
 
-ROOT = Path(__file__).resolve().parents[2]
 TINY_INTRINSICS = Intrinsics(60.0, 60.0, 31.5, 31.5, 64, 64)
 # The fast preset's raised learning rates: a few dozen steps then move the model visibly.
 FAST_LR = {"optim": {"grid_lr": 0.02, "mlp_lr": 0.002}}
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("build_library_tool", ROOT / "tools" / "build_library.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _box_views(count: int = 6):
@@ -125,7 +117,7 @@ def test_meshes_tool_builds_a_verifiable_entry_near_the_mesh(tmp_path):
     mesh_path = tmp_path / "can_a.obj"
     textured.export(mesh_path)
     library_dir = tmp_path / "library"
-    code = _tool().main(["meshes", str(mesh_path), "--category", "can", "--out", str(library_dir), "--views", "6",
+    code = build_library_main(["meshes", str(mesh_path), "--category", "can", "--out", str(library_dir), "--views", "6",
                          "--size", "64", "--steps", "40", "--rays", "256", "--seed", "1", "--no-progress"])
     assert code == 0
     library = Library(library_dir, create=False)
@@ -151,7 +143,7 @@ def test_meshes_tool_builds_a_verifiable_entry_near_the_mesh(tmp_path):
     # Six orbit views see the can from all sides: the cloud spans its whole extent.
     assert np.all(np.ptp(entry.points, axis=0) > 0.8 * (upper - lower))
     # Entries exist: a second build must ask for --overwrite.
-    assert _tool().main(["meshes", str(mesh_path), "--category", "can", "--out", str(library_dir),
+    assert build_library_main(["meshes", str(mesh_path), "--category", "can", "--out", str(library_dir),
                          "--no-progress"]) == 2
 
 
@@ -169,7 +161,7 @@ def test_run_tool_makes_one_entry_per_object(smoke_scene, tmp_path):
     run_dir = tmp_path / "run_a"
     reconstruct(smoke_scene / "seq0", run_dir, config=load_config(tiny), frames=6, progress=False)
     library_dir = tmp_path / "library"
-    assert _tool().main(["run", str(run_dir), "--out", str(library_dir), "--views", "2", "--no-progress"]) == 0
+    assert build_library_main(["run", str(run_dir), "--out", str(library_dir), "--views", "2", "--no-progress"]) == 0
 
     arrays, header = checkpoint.load(run_dir / "checkpoint.npz")
     records = {r["instance_id"]: r for r in header["mapper"]["records"]}
@@ -215,13 +207,13 @@ def test_run_tool_makes_one_entry_per_object(smoke_scene, tmp_path):
 
 
 def test_run_tool_names_a_folder_that_is_not_a_run(tmp_path, capsys):
-    assert _tool().main(["run", str(tmp_path), "--out", str(tmp_path / "library"), "--no-progress"]) == 2
+    assert build_library_main(["run", str(tmp_path), "--out", str(tmp_path / "library"), "--no-progress"]) == 2
     assert f"{tmp_path / 'config.json'}: missing" in capsys.readouterr().err
 
 
 def test_meshes_tool_on_a_generated_scene_uses_textured_mujoco_views(smoke_scene, tmp_path):
     library_dir = tmp_path / "library"
-    assert _tool().main(["meshes", str(smoke_scene), "--out", str(library_dir), "--views", "4", "--size", "64",
+    assert build_library_main(["meshes", str(smoke_scene), "--out", str(library_dir), "--views", "4", "--size", "64",
                          "--steps", "2", "--rays", "128", "--no-progress"]) == 0
     library = Library(library_dir, create=False)
     scene = json.loads((smoke_scene / "seq0" / "scene.json").read_text())

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from engine.benchmarks import quality
+from engine.benchmarks import quality, scene_data
 
 TINY = {"sampling": {"rays_per_object": 256, "keyframes_per_step": 2}, "optim": {"steps_per_frame": 2},
         "background": {"rays": 256}, "meshing": {"voxel_size_m": 0.02}, "checkpoint": {"every_n_frames": 0}}
@@ -45,15 +45,14 @@ def test_table_has_both_methods_side_by_side(quality_run, capsys):
 
 def test_an_existing_scene_is_reused_not_regenerated(quality_run, monkeypatch):
     root, _ = quality_run
-    import scenes.generator
 
     def refuse(*args, **kwargs):
         raise AssertionError("the scene was generated again")
 
-    monkeypatch.setattr(scenes.generator, "generate_scene", refuse)
+    monkeypatch.setattr(scene_data, "generate_scene", refuse)
     messages = []
-    sequence = quality.ensure_scene("smoke", root / "data", frames=FRAMES, width=WIDTH, height=HEIGHT, seed=0,
-                                    log=messages.append)
+    sequence = scene_data.ensure_scene("smoke", root / "data", frames=FRAMES, width=WIDTH, height=HEIGHT, seed=0,
+                                       log=messages.append)
     assert (sequence / "scene.json").is_file() and messages[0].startswith("reusing")
 
 

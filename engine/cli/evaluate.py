@@ -1,4 +1,5 @@
-"""`tools/evaluate.py RUN --gt SCENE_OR_SEQUENCE_DIR`: argument parsing and the console table."""
+"""`priormap-evaluate RUN --gt SCENE_OR_SEQUENCE_DIR` (`tools/evaluate.py`): evaluate a reconstruction run
+against the ground truth, print the tables, write RUN/eval/."""
 from __future__ import annotations
 
 import argparse
@@ -7,12 +8,14 @@ from pathlib import Path
 
 from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import EvaluationError
+from engine.evaluation.report import markdown_tables, write_outputs
+from engine.evaluation.run import evaluate_run
+from kernels.common.errors import BackendUnavailable
 
 
 def build_parser() -> argparse.ArgumentParser:
     defaults = EvaluationConfig()
     parser = argparse.ArgumentParser(
-        prog="tools/evaluate.py",
         description="Accuracy / completion / completion ratio of a run's meshes against the GT, on seen parts "
                     "and whole objects; writes RUN/eval/metrics.json, metrics.md, per_object.png.")
     parser.add_argument("run", type=Path, help="run folder written by tools/reconstruct.py (holds config.json)")
@@ -32,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="cull with every n-th frame, frames (default %(default)d = all)")
     parser.add_argument("--thresholds", type=float, nargs="+", default=list(defaults.thresholds_m),
                         help="completion-ratio thresholds, metres (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="surface-sampling seed (default %(default)d)")
+    parser.add_argument("--seed", type=int, default=defaults.seed,
+                        help="surface-sampling seed, integer (default %(default)d)")
     parser.add_argument("--no-scene", action="store_true", help="skip the scene-level metrics")
     parser.add_argument("--backend", choices=("cpu", "gpu"), default=defaults.backend,
                         help="where the culling kernel runs (default %(default)s)")
@@ -40,10 +44,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from engine.evaluation.report import markdown_tables, write_outputs
-    from engine.evaluation.run import evaluate_run
-    from kernels.common.errors import BackendUnavailable
-
     args = build_parser().parse_args(argv)
     try:
         config = EvaluationConfig(thresholds_m=tuple(args.thresholds), object_density_per_m2=args.density * 1e4,

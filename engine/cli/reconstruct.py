@@ -1,0 +1,99 @@
+"""Reconstruct a sequence object by object: `priormap-reconstruct DATASET --out RUN_DIR` (`tools/reconstruct.py`).
+
+Writes RUN_DIR/config.json (resolved), meshes/obj_<id>.ply, scene.ply, timings.json, losses.jsonl
+and checkpoint.npz; see engine/run.py.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from engine.config import ConfigError, MapperConfig, load_config
+from engine.datasets import DatasetError
+from engine.run import RunError, reconstruct
+from kernels.common.errors import BackendUnavailable
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dataset", help="sequence folder (priormap / vMAP Replica / ScanNet export layout)")
+    parser.add_argument("--out", required=True, help="run folder to write")
+    parser.add_argument("--method", choices=("ours", "tsdf"), default="ours",
+                        help="ours: neural object models; tsdf: one Open3D TSDF volume per object (5 mm voxels)")
+    parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu",
+                        help="cpu: Taichi x64 + Warp cpu; gpu: Taichi CUDA + Warp cuda:0 (error without CUDA)")
+    parser.add_argument("--frames", type=int, default=None, help="use only the first N frames (count)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random draw (integer)")
+    parser.add_argument("--config", default=None,
+                        help="JSON file with MapperConfig fields to override (partial; see engine/config.py)")
+    parser.add_argument("--preset", choices=("paper", "fast"), default="paper",
+                        help="paper: the paper's settings; fast: reduced rays/steps for a 2-core CPU demo")
+    parser.add_argument("--layout", choices=("auto", "priormap", "replica", "scannet"), default="auto",
+                        help="dataset layout (auto-detected by default)")
+    parser.add_argument("--intrinsics", default=None,
+                        help="intrinsics JSON (fx, fy, cx, cy in pixels; width, height) for Replica folders "
+                             "without scene.json")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.npz")
+    parser.add_argument("--checkpoint-every", type=int, default=None,
+                        help="frames between checkpoints (count of frames; 0 = never)")
+    parser.add_argument("--mesh-every", type=int, default=None,
+                        help="also extract meshes every N frames (count of frames; 0 = end only)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--library", default=None,
+                        help="object library folder (priormap-build-library): reuse its objects as priors")
+    parser.add_argument("--prior-mode", choices=("auto", "gt"), default=None,
+                        help="auto: descriptor retrieval + registration (default); gt: entry and pose from "
+                             "the dataset's ground truth (ablations)")
+    parser.add_argument("--no-keyframe-synthesis", action="store_true",
+                        help="do not add views rendered from retrieved models to their keyframes")
+    parser.add_argument("--freeze-prior-grids", action="store_true",
+                        help="also freeze the grids of initialised objects (fixed library models)")
+    return parser
+
+
+def config_overrides(args: argparse.Namespace) -> dict:
+    """The `load_config` overrides the flags ask for (nested like MapperConfig), validated with the rest."""
+    overrides: dict = {"seed": args.seed, "backend": args.backend}
+    if args.checkpoint_every is not None:
+        overrides["checkpoint"] = {"every_n_frames": args.checkpoint_every}
+    if args.mesh_every is not None:
+        overrides["meshing"] = {"every_n_frames": args.mesh_every}
+    priors = {}
+    if args.library is not None:
+        priors["library"] = str(Path(args.library).resolve())
+    if args.prior_mode is not None:
+        priors["mode"] = args.prior_mode
+    if args.no_keyframe_synthesis:
+        priors["keyframe_synthesis"] = False
+    if args.freeze_prior_grids:
+        priors["freeze_grids"] = True
+    if priors:
+        overrides["priors"] = priors
+    return overrides
+
+
+def mapper_config(args: argparse.Namespace) -> MapperConfig:
+    """Defaults, `--preset`, `--config`, then the flags; validated once, after all of them."""
+    return load_config(args.config, preset=None if args.preset == "paper" else args.preset, **config_overrides(args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        result = reconstruct(args.dataset, args.out, config=mapper_config(args), method=args.method,
+                             frames=args.frames, resume=args.resume, layout=args.layout, intrinsics=args.intrinsics,
+                             progress=not args.no_progress)
+    except (BackendUnavailable, ConfigError, DatasetError, RunError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    mean = result.timings["mean"]
+    print(f"reconstructed {result.frames} frames, {sum(m is not None for m in result.meshes.values())} object meshes, "
+          f"{mean.get('total_ms', 0):.1f} ms/frame")
+    for name in ("config.json", "meshes", "scene.ply", "timings.json", "losses.jsonl", "checkpoint.npz",
+                 "priors.json"):
+        path = result.out_dir / name
+        if path.exists():
+            print(f"  {path}")
+    return 0
