@@ -103,15 +103,6 @@ def generate_scene(preset: str | os.PathLike | dict, out_dir: str | os.PathLike,
     return generate(preset, out_dir, config, progress=progress)
 
 
-def class_table(objects: list[SceneObject]) -> dict[str, int]:
-    """Category -> class id, the assets' stable ids for every category (scene.json lists them all)."""
-    table = dict(assets.CATEGORY_CLASS_IDS)
-    for obj in objects:
-        if obj.spec.category not in table:  # spec validation prevents this; keep ids well defined anyway
-            table[obj.spec.category] = max(table.values()) + 1
-    return table
-
-
 def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, config: GenerationConfig,
              progress: bool = True) -> GeneratedScene:
     config.validate()
@@ -130,7 +121,7 @@ def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, confi
             variant_objects = settle(spec, variant_objects, room_textures, config.model, movable=set(moved))
         variants.append((REARRANGED_VARIANT, variant_objects, set(moved)))
 
-    classes = class_table(objects)
+    classes = dict(assets.CATEGORY_CLASS_IDS)  # every category's stable id (scene.json lists them all)
     preset_label = preset if isinstance(preset, str) and not preset.endswith(".json") else spec.name
     total = config.frames * (config.sequences + (1 if config.rearranged else 0))
     bar = _progress(total, f"rendering {spec.name}", progress)
@@ -312,7 +303,7 @@ def _write_manifest(sequence_dir, spec, objects, config, classes, instance_class
         "scene_mesh": f"{rel}/scene.ply",
         "room": {"size": list(spec.room.size), "wall_height": spec.room.wall_height},
         "generator": {
-            "preset": preset_label if isinstance(preset_label, str) else spec.name, "spec_name": spec.name,
+            "preset": preset_label, "spec_name": spec.name,
             "seed": config.seed, "trajectory": config.trajectory.kind, "variant": variant or "original",
             "noise": dataclasses.asdict(config.noise), "noise_enabled": config.noise.enabled,
             "settled": config.settle, "version": GENERATOR_VERSION, "fovy_deg": config.model.fovy_deg,

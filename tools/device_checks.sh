@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU checks on the `device` machine (see ../shared/DEVICE.md): the CUDA kernels against their
+# GPU checks on a CUDA machine: the CUDA kernels against their
 # references, then the kernel, Warp and mapper benchmarks. Writes logs under $OUT.
 # Run after staging Taichi/Warp into /tmp/site:  bash tools/device_checks.sh [tests|bench|all]
 set -uo pipefail

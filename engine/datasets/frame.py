@@ -1,4 +1,4 @@
-"""`Frame`: one RGB-D frame with masks and pose, in the engine's units (DESIGN §2)."""
+"""`Frame`: one RGB-D frame with masks and pose, in the engine's units (docs/conventions.md)."""
 from __future__ import annotations
 
 import dataclasses

@@ -37,9 +37,9 @@ from matplotlib.figure import Figure
 from engine.datasets import open_sequence
 from engine.evaluation.config import completion_ratio_key, threshold_label
 from engine.evaluation.metrics import EvaluationError, PreparedMesh, surface_metrics
+from engine.evaluation.report import save_figure, write_result
 from engine.evaluation.run import load_mesh, read_run_config, resolve_sequence_dir
 from engine.evaluation.visibility import SeenOracle
-from kernels.common.atomic_io import write_json, write_text, write_with
 
 SNAPSHOT_DIR = re.compile(r"^meshes_frame_(\d+)$")
 OBJECT_MESH = re.compile(r"^obj_(\d+)\.ply$")
@@ -288,15 +288,10 @@ def plot(result: dict, path: str | Path) -> None:
     axis.set_ylim(0, 100)
     axis.legend(fontsize=8)
     axis.set_title("grid interpolation vs re-initialisation at box growth")
-    figure.tight_layout()
-    write_with(Path(path), lambda tmp: figure.savefig(tmp, dpi=120, format="png"))
+    save_figure(figure, path)
 
 
 def write_outputs(result: dict, out_dir: str | Path) -> dict[str, Path]:
     """ablation.json, ablation.md, ablation.png in `out_dir` (atomic writes)."""
-    out_dir = Path(out_dir)
-    paths = {"json": out_dir / "ablation.json", "markdown": out_dir / "ablation.md", "figure": out_dir / "ablation.png"}
-    write_json(paths["json"], result)
-    write_text(paths["markdown"], markdown_table(result))
-    plot(result, paths["figure"])
-    return paths
+    return write_result(out_dir, {"json": "ablation.json", "markdown": "ablation.md", "figure": "ablation.png"},
+                        result, markdown_table(result), plot)

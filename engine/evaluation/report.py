@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -93,15 +94,28 @@ def per_object_figure(metrics: dict, path: Path) -> None:
     axes[1].set_xticks(x)
     axes[1].set_xticklabels(labels, rotation=60, ha="right", fontsize=7)
     figure.suptitle(f"per-object metrics (surface protocol), method {metrics.get('method')}")
+    save_figure(figure, path)
+
+
+def save_figure(figure: Figure, path: str | Path) -> None:
+    """The figure, laid out, as a 120 dpi PNG (atomic write)."""
     figure.tight_layout()
-    write_with(path, lambda tmp: figure.savefig(tmp, dpi=120, format="png"))
+    write_with(Path(path), lambda tmp: figure.savefig(tmp, dpi=120, format="png"))
+
+
+def write_result(out_dir: str | Path, names: dict[str, str], result: dict, markdown: str,
+                 draw: Callable[[dict, Path], None]) -> dict[str, Path]:
+    """`result` as JSON, `markdown` and the figure `draw(result, path)` saves, into `out_dir` under
+    `names` {"json", "markdown", "figure"} (atomic writes); returns their paths by the same keys."""
+    out_dir = Path(out_dir)
+    paths = {kind: out_dir / names[kind] for kind in ("json", "markdown", "figure")}
+    write_json(paths["json"], result)
+    write_text(paths["markdown"], markdown)
+    draw(result, paths["figure"])
+    return paths
 
 
 def write_outputs(metrics: dict, out_dir: str | Path) -> dict[str, Path]:
     """Write metrics.json, metrics.md and per_object.png into `out_dir` (atomically); return their paths."""
-    out_dir = Path(out_dir)
-    paths = {"json": out_dir / "metrics.json", "markdown": out_dir / "metrics.md", "figure": out_dir / "per_object.png"}
-    write_json(paths["json"], metrics)
-    write_text(paths["markdown"], markdown_tables(metrics))
-    per_object_figure(metrics, paths["figure"])
-    return paths
+    return write_result(out_dir, {"json": "metrics.json", "markdown": "metrics.md", "figure": "per_object.png"},
+                        metrics, markdown_tables(metrics), per_object_figure)

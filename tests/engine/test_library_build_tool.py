@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from engine.benchmarks.scene_data import mujoco_renderer_factory
 from engine.cli.build_library import main as build_library_main
 from engine.config import load_config
 from engine.library.fit import FitConfig, FitView, fit_object, mesh_sources, views_from_rendered
@@ -243,7 +244,7 @@ def test_library_views_of_textured_canonical_meshes_match_the_objects_in_the_vid
         mesh, uv, texture, colour = load_textured_mesh(info.canonical_mesh)
         assert texture is not None, info.canonical_mesh
         views = describable(render_mesh_views(mesh, uv, texture, render, colour=colour,
-                                              renderer_factory=_tool().mujoco_renderer_factory), descriptor)
+                                              renderer_factory=mujoco_renderer_factory), descriptor)
         entries[info.instance_id] = descriptor.describe_views([v.rgb for v in views], [v.instance == 1 for v in views])
     scores = video_similarities(entries, sequence, descriptor, frame_stride=2)
     names = {info.instance_id: info.name for info in sequence.objects}
