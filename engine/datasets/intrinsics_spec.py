@@ -16,8 +16,8 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
-from kernels.common.camera import Intrinsics
 from engine.datasets.errors import DatasetError
+from kernels.common.camera import Intrinsics
 
 INTRINSICS_FILES = ("intrinsics.json", "cam_params.json")
 """File names searched for in the sequence folder, then its parent (vMAP's Replica_empty keeps

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from kernels.common.camera import check_rigid
 from engine.datasets.errors import DatasetError
+from kernels.common.camera import check_rigid
 
 
 def _read_text(path: Path, frame: int | None) -> str:

@@ -26,12 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from kernels.common.camera import Intrinsics, resample_to_intrinsics
 from engine.datasets.errors import DatasetError
 from engine.datasets.images import image_size, label_to_int, read_depth, read_image, rgb_to_float
 from engine.datasets.numbering import check_same_frames, check_strided, numbered_files
 from engine.datasets.poses import check_pose, read_matrix
 from engine.datasets.sequence import Sequence
+from kernels.common.camera import Intrinsics, resample_to_intrinsics
 
 COLOR = ("color", "", ".jpg")
 DEPTH = ("depth", "", ".png")

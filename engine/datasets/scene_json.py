@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from kernels.common.camera import Intrinsics, check_rigid
 from engine.datasets.errors import DatasetError
 from engine.datasets.sequence import ObjectInfo
+from kernels.common.camera import Intrinsics, check_rigid
 
 FORMAT = "priormap-sequence"
 VERSIONS = (1,)

@@ -8,9 +8,9 @@ from typing import Iterator
 
 import numpy as np
 
-from kernels.common.camera import Intrinsics
 from engine.datasets.errors import DatasetError
 from engine.datasets.frame import Frame
+from kernels.common.camera import Intrinsics
 
 
 @dataclasses.dataclass(frozen=True)

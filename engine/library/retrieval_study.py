@@ -15,9 +15,9 @@ import dataclasses
 
 import numpy as np
 
-from kernels.common.camera import Intrinsics
 from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.views import MeshRendererFactory, orbit_poses, raycast_mesh_renderer
+from kernels.common.camera import Intrinsics
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from kernels.common.camera import Intrinsics
 from engine.datasets import DatasetError, Frame, detect_layout, open_sequence
+from kernels.common.camera import Intrinsics
 
 W, H, N = 16, 12, 3
 FX, FY, CX, CY = 20.0, 21.0, 7.5, 5.5

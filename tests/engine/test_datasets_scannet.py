@@ -5,8 +5,8 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from kernels.common.camera import Intrinsics, resample_to_intrinsics
 from engine.datasets import DatasetError, detect_layout, open_sequence
+from kernels.common.camera import Intrinsics, resample_to_intrinsics
 from tests.engine.test_datasets import random_pose
 
 DW, DH = 16, 12        # depth resolution

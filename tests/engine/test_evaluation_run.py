@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from kernels.common.atomic_io import write_json
 from engine.cli.evaluate import main as evaluate_main
 from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import EvaluationError
 from engine.evaluation.run import evaluate_run
+from kernels.common.atomic_io import write_json
 from test_evaluation_synthetic import orbit_poses, render_sequence, tabletop_objects, write_sequence
 
 FAST = EvaluationConfig(object_density_per_m2=3e4, scene_density_per_m2=3e3)

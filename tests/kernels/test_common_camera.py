@@ -1,9 +1,16 @@
 """kernels.common.camera: the pinhole convention, projection round trips, rays, pose checks, resampling."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from kernels.common.camera import (Intrinsics, backproject, check_rigid, pixel_rays, project,
-                           resample_to_intrinsics)
+from kernels.common.atomic_io import atomic_path, write_json
+from kernels.common.camera import (Intrinsics, backproject, backproject_with_pixels, check_rigid, look_at,
+                                   mujoco_intrinsics, pixel_rays, project, project_to_pixels, resample_to_intrinsics)
+from kernels.common.inputs import as_intrinsics, as_pose
 
 K = Intrinsics(fx=554.26, fy=540.5, cx=319.5, cy=239.5, width=640, height=480)
 
@@ -146,3 +153,90 @@ def test_resample_to_intrinsics_follows_the_pixel_map():
     assert nearest.dtype == np.int32
     assert np.array_equal(nearest, (np.floor(expected_u + 0.5).astype(int) // 8) * 10
                           + np.floor(expected_v + 0.5).astype(int) // 8)
+
+
+def test_intrinsics_without_image_size_are_for_kernel_inputs_only():
+    bare = as_intrinsics({"fx": 50.0, "fy": 52.0, "cx": 23.5, "cy": 17.5, "width": 999})
+    assert bare == Intrinsics(50.0, 52.0, 23.5, 17.5) and bare.width is None
+    assert as_intrinsics(K) is K  # an Intrinsics keeps its size
+    assert as_intrinsics(K.matrix) == Intrinsics(K.fx, K.fy, K.cx, K.cy)
+    with pytest.raises(ValueError, match="image size"):
+        bare.shape
+    with pytest.raises(ValueError, match="both width and height"):
+        Intrinsics(fx=1, fy=1, cx=0, cy=0, width=4)
+    with pytest.raises(ValueError, match="intrinsics"):
+        as_intrinsics({"fx": 1.0, "fy": 1.0, "cx": 0.0})
+
+
+def test_backproject_with_pixels_returns_row_major_indices_and_takes_the_image_size_of_the_depth():
+    small = Intrinsics(fx=10.0, fy=11.0, cx=1.5, cy=1.0)
+    depth = np.array([[0.0, 2.0, 0.0, 1.0], [3.0, 0.0, 0.0, 0.0], [0.0, 0.0, 4.0, 0.0]], np.float32)
+    points, flat = backproject_with_pixels(depth, small)
+    assert flat.tolist() == [1, 3, 4, 10]
+    v, u = np.divmod(flat, 4)
+    assert np.array_equal(points[:, 2], depth.reshape(-1)[flat])
+    assert np.allclose(points[:, 0], (u - 1.5) / 10.0 * points[:, 2])
+    assert np.allclose(points[:, 1], (v - 1.0) / 11.0 * points[:, 2])
+
+
+def test_project_to_pixels_rounds_to_the_nearest_centre_and_drops_points_at_the_camera_plane():
+    small = Intrinsics(fx=10.0, fy=10.0, cx=1.5, cy=1.0, width=4, height=3)
+    camera = np.array([[0.149, -0.051, 1.0],    # u = 2.99 -> 3, v = 0.49 -> 0
+                       [-0.151, 0.149, 1.0],    # u = -0.01 -> 0, v = 2.49 -> 2
+                       [-0.2, 0.0, 1.0],        # u = -0.5 -> 0 (half-pixel edge belongs to pixel 0)
+                       [0.201, 0.0, 1.0],       # u = 3.51 -> 4: outside
+                       [0.0, 0.0, 1e-7],        # on the camera plane
+                       [0.0, 0.0, -1.0]])       # behind
+    z, u, v, inside = project_to_pixels(camera, small, np.eye(4), small.shape)
+    assert inside.tolist() == [True, True, True, False, False, False]
+    assert u.tolist() == [3, 0, 0, 0, 0, 0] and v.tolist() == [0, 2, 1, 0, 0, 0]
+    assert np.array_equal(z, camera[:, 2])
+
+
+def test_look_at_has_no_roll_and_a_fixed_answer_looking_straight_down():
+    T = look_at([1.0, -2.0, 1.5], [0.0, 0.0, 0.5])
+    check_rigid(T, "look_at")
+    assert abs(T[2, 0]) < 1e-12  # image x stays horizontal
+    forward = np.array([-1.0, 2.0, -1.0]) / np.sqrt(6.0)
+    assert np.allclose(T[:3, 2], forward) and np.allclose(T[:3, 3], [1.0, -2.0, 1.5])
+    down = look_at([0.0, 0.0, 1.0], [0.0, 0.0, 0.0])
+    assert np.allclose(down[:3, :3], [[1, 0, 0], [0, -1, 0], [0, 0, -1]])
+    with pytest.raises(ValueError, match="coincide"):
+        look_at([1.0, 1.0, 1.0], [1.0, 1.0, 1.0])
+
+
+def test_kernel_pose_checks_are_the_rigid_pose_rule():
+    A = random_pose(np.random.default_rng(2))
+    assert np.array_equal(as_pose(A), check_rigid(A, "T_wc"))
+    A[3, 2] = 1e-9  # the last row must be exact
+    with pytest.raises(ValueError, match="T_wc of frame 3"):
+        as_pose(A, "T_wc of frame 3")
+
+
+def test_mujoco_intrinsics_of_the_generated_camera():
+    K55 = mujoco_intrinsics(640, 480, 55.0)
+    assert K55.shape == (480, 640) and (K55.cx, K55.cy) == (319.5, 239.5)
+    assert K55.fx == K55.fy == pytest.approx(461.0357, abs=1e-4)
+
+
+def test_atomic_json_sorts_keys_unless_told_and_leaves_no_temporary_files(tmp_path):
+    write_json(tmp_path / "sorted.json", {"b": 1, "a": 2})
+    write_json(tmp_path / "kept.json", {"b": 1, "a": 2}, sort_keys=False)
+    assert (tmp_path / "sorted.json").read_text() == '{\n  "a": 2,\n  "b": 1\n}\n'
+    assert (tmp_path / "kept.json").read_text() == '{\n  "b": 1,\n  "a": 2\n}\n'
+    with pytest.raises(RuntimeError):
+        with atomic_path(tmp_path / "never.bin") as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("killed")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.json", "sorted.json"]
+
+
+def test_the_common_package_imports_nothing_heavy():
+    code = ("import sys, kernels.common.camera, kernels.common.inputs, kernels.common.instances, "
+            "kernels.common.atomic_io, kernels.common.errors; "
+            "print(sorted(m for m in ('taichi', 'warp', 'open3d', 'mujoco', 'trimesh', 'engine', 'scenes') "
+            "if m in sys.modules))")
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                         capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
