@@ -1,7 +1,7 @@
 """MuJoCo synthetic scenes: procedural assets, scene composition, camera paths, rendering, dataset writer.
 
-Imports only mujoco, trimesh, numpy and imageio (never `engine`); mujoco is imported lazily so that
-machines without it can still import the package. Rendering is headless (EGL) unless MUJOCO_GL says
+Imports mujoco, trimesh, numpy, imageio and `kernels.common` (the camera and file conventions),
+never `engine`; mujoco is imported lazily so that machines without it can still import the package. Rendering is headless (EGL) unless MUJOCO_GL says
 otherwise; it has to be chosen before mujoco's GL module is first imported, hence here.
 """
 import os
