@@ -1,6 +1,7 @@
 """The packages' import graph keeps the layering of docs/architecture.md.
 
-    tools -> engine.benchmarks -> engine core -> kernels        (scenes: below tools and benchmarks only)
+    tools -> engine.cli -> engine.benchmarks -> engine core -> kernels
+    (scenes: below tools, engine.cli and benchmarks only; kernels.common: numpy only, importable by all)
 
 Read from the source with `ast` (every import statement, function-local ones included), so the
 test needs no import of the packages. Rules:
@@ -24,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("engine", "kernels", "scenes", "tools")
 
 ALLOWED = {
-    "tools": {"tools", "benchmarks", "engine", "kernels", "scenes"},
+    "tools": {"tools", "cli", "benchmarks", "engine", "kernels", "scenes"},
+    "cli": {"cli", "benchmarks", "engine", "kernels", "scenes"},
     "benchmarks": {"benchmarks", "engine", "kernels", "scenes"},
     "engine": {"engine", "kernels"},
     "kernels": {"kernels"},
@@ -35,13 +37,9 @@ ALLOWED = {
 """Layer -> layers its modules may import."""
 
 EVALUATION_MUST_NOT_IMPORT = ("engine.mapper", "engine.run", "engine.training", "engine.methods",
-                              "engine.baselines", "engine.priors", "engine.benchmarks")
+                              "engine.baselines", "engine.priors", "engine.benchmarks", "engine.cli")
 
 KNOWN_VIOLATIONS = {
-    # --- being fixed by the "conventions" helper (issue 11 items 4, 5, 7) ---
-    ("engine.evaluation.ablation", "engine.run"),  # evaluation runs reconstructions
-    ("engine.benchmarks.priors", "tools"),  # shells out to tools/build_library.py
-    "cycle: engine.benchmarks.growth_ablation engine.benchmarks.quality",
     # --- being fixed by the "kernels" helper (items 1, 4): production code importing the twins ---
     ("engine.config", "kernels.reference.losses"),  # LossConfig.kernel(): the kernels' loss weights
     ("engine.config", "kernels.reference.pointcloud"),  # ObjectConfig.cloud(): ObjectCloudConfig
@@ -51,14 +49,10 @@ KNOWN_VIOLATIONS = {
     ("kernels.taichi.resample", "kernels.reference.encoding"),
     ("kernels.taichi.resample", "kernels.reference.init"),
     ("kernels.taichi.resample", "kernels.reference.resample"),
-    ("kernels.warp.camera", "kernels.reference.geometry_inputs"),
     ("kernels.warp.culling", "kernels.reference.culling"),
-    ("kernels.warp.culling", "kernels.reference.geometry_inputs"),
     ("kernels.warp.marching_cubes", "kernels.reference.marching_cubes"),
     ("kernels.warp.pointcloud", "kernels.reference.boxes"),
-    ("kernels.warp.pointcloud", "kernels.reference.geometry_inputs"),
     ("kernels.warp.pointcloud", "kernels.reference.pointcloud"),
-    ("kernels.warp.reprojection", "kernels.reference.geometry_inputs"),
     ("kernels.warp.reprojection", "kernels.reference.reprojection"),
 }
 
@@ -112,6 +106,8 @@ def layer(module: str) -> str:
         return "reference"
     if module.startswith("engine.benchmarks"):
         return "benchmarks"
+    if module.startswith("engine.cli"):
+        return "cli"
     return module.split(".")[0]
 
 
@@ -209,3 +205,32 @@ def test_the_checker_sees_function_local_and_relative_imports(tmp_path, monkeypa
     assert ("engine.evaluation.score", "engine.run") in found
     assert ("kernels.k", "engine.run") in found
     assert "cycle: engine.sub.a engine.sub.b" in found
+
+
+def test_kernels_common_needs_only_numpy():
+    """The conventions module sits below every layer: numpy and the standard library only."""
+    graph, _ = import_graph()
+    for path in sorted((ROOT / "kernels" / "common").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
+            for name in names:
+                top = name.split(".")[0]
+                assert top in {"numpy", "__future__"} | set(sys.stdlib_module_names) or \
+                    name.startswith("kernels.common"), f"{path.name} imports {name}"
+    assert all(target.startswith("kernels.common") for module, targets in graph.items()
+               if module.startswith("kernels.common") for target in targets)
+
+
+def test_engine_core_imports_neither_benchmarks_nor_command_lines_nor_mujoco():
+    graph, _ = import_graph()
+    offenders = sorted((module, target) for module, targets in graph.items()
+                       if layer(module) == "engine" for target in targets if layer(target) in ("benchmarks", "cli"))
+    assert offenders == []
+    for module, path in _modules().items():
+        if layer(module) != "engine":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not any(name.split(".")[0] == "mujoco" for name in names), f"{module} imports mujoco"

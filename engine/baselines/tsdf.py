@@ -22,7 +22,7 @@ from typing import Iterable, Mapping
 import numpy as np
 import trimesh
 
-from engine.camera import backproject
+from kernels.common.camera import backproject
 from engine.config import MapperConfig, TSDFConfig
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 

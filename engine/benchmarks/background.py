@@ -26,9 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.atomic_io import write_json, write_text
+from kernels.common.atomic_io import write_json, write_text
 from engine.backend import select
-from engine.benchmarks.quality import ensure_scene, format_cell, metric_columns
+from engine.benchmarks.scene_data import ensure_scene
+from engine.benchmarks.summary import format_cell, metric_columns
 from engine.config import BACKGROUND_MODELS, ConfigError, load_config
 from engine.datasets import DatasetError, open_sequence
 from engine.evaluation.config import EvaluationConfig, completion_ratio_key, threshold_label
@@ -37,7 +38,7 @@ from engine.evaluation.report import write_outputs
 from engine.evaluation.run import evaluate_run
 from engine.mapper import Mapper
 from engine.run import RunError, reconstruct
-from kernels.warp.runtime import BackendUnavailable
+from kernels.common.errors import BackendUnavailable
 
 PARTS = ("seen", "whole")
 

@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from engine.atomic_io import write_json
+from kernels.common.atomic_io import write_json
 from engine.backend import select
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 from engine.config import load_config, to_dict
 from engine.datasets import Frame, open_sequence
 from engine.mapper import Mapper

@@ -1,11 +1,11 @@
-"""`Frame`: one RGB-D frame with masks and pose, in the engine's units (DESIGN §2)."""
+"""`Frame`: one RGB-D frame with masks and pose, in the engine's units (docs/conventions.md)."""
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
 
-from engine.camera import Intrinsics
+from kernels.common.camera import Intrinsics
 
 
 @dataclasses.dataclass

@@ -20,7 +20,7 @@ import numpy as np
 
 from engine import checkpoint as checkpoints
 from engine.backend import select
-from engine.camera import Intrinsics, nearest_rigid
+from kernels.common.camera import Intrinsics, nearest_rigid
 from engine.config import ConfigError, load_config
 from engine.datasets import DatasetError, open_sequence, read_scene_json
 from engine.library.build import assemble_entry, cloud_from_views

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from engine import checkpoint as checkpoints
-from engine.camera import Intrinsics, check_rigid
+from kernels.common.camera import Intrinsics, check_rigid
 from engine.datasets import DatasetError, read_scene_json
 from engine.library.descriptor import HandcraftedDescriptor, retrieve
 from engine.library.registration import ObjectView, register, score

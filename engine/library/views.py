@@ -1,13 +1,15 @@
 """Views of textured meshes for the library: the `ViewRenderer` interface and a ray-cast renderer.
 
 `engine.library.build` renders mesh views through a `MeshRendererFactory`, injected by the caller.
-`tools/build_library.py` passes the MuJoCo renderer (`scenes.mesh_views`, wrapped in
-`ImageRendererAdapter`), which draws objects with the generator's lights and materials, as they
-look in the videos. `RaycastRenderer` (open3d RaycastingScene, CPU) stays because engine code may
-not import MuJoCo (DESIGN layout): it is the default of engine-side callers (`retrieval_study`) and
-gives engine tests exact synthetic frames without OpenGL. Its shading is view-independent on
-purpose (a fixed directional light in the scene frame plus ambient), so an object keeps its
-colours from every viewpoint, as with MuJoCo's head light off (DESIGN §4).
+`priormap-build-library` passes the MuJoCo renderer (`scenes.mesh_views`, wrapped in
+`ImageRendererAdapter` by `engine.benchmarks.scene_data`), which draws objects with the generator's
+lights and materials, as they look in the videos. `RaycastRenderer` (open3d RaycastingScene, CPU)
+stays because engine core may not import scenes or MuJoCo (docs/conventions.md): it is the default
+of engine-side callers (`retrieval_study`) and gives engine tests exact synthetic frames without
+OpenGL. Its shading is view-independent on purpose (a fixed directional light in the scene frame
+plus ambient), so an object keeps its colours from every viewpoint, as with MuJoCo's head light off.
+
+open3d is imported inside the functions that ray-cast: it is optional on the GPU machine.
 
 Open surfaces (`is_open_surface`) are rendered one-sided by both renderers (paper, supplementary:
 "use normal information to only retain one side of the surface"): a face is seen only from the
@@ -19,8 +21,9 @@ import dataclasses
 from typing import Callable, Protocol
 
 import numpy as np
+import trimesh
 
-from engine.camera import Intrinsics, check_rigid, pixel_rays
+from kernels.common.camera import Intrinsics, check_rigid, look_at, pixel_rays
 
 LIGHT_DIRECTION = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
 """Unit direction towards the light, scene frame (z up: light from above)."""
@@ -58,8 +61,6 @@ The renderer's `close()`, when it has one, is called after the views are rendere
 def is_open_surface(mesh) -> bool:
     """True when the triangle mesh is not a closed surface once seam duplicates (vertices at the same
     position, split for their UVs) are merged: some edge does not join exactly two faces."""
-    import trimesh
-
     merged = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), process=False)
     merged.merge_vertices(merge_tex=True, merge_norm=True)
     return not merged.is_watertight
@@ -227,24 +228,6 @@ class RaycastRenderer:
         column = np.clip(np.floor(uv[:, 0] * width), 0, width - 1).astype(np.int64)
         row = np.clip(np.floor((1.0 - uv[:, 1]) * height), 0, height - 1).astype(np.int64)
         return surface.texture[row, column].astype(np.float64) / 255.0
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Camera -> world pose (OpenCV axes) of a camera at `eye` looking at `target` with `up` roughly up."""
-    eye, target, up = (np.asarray(x, np.float64) for x in (eye, target, up))
-    forward = target - eye
-    if np.linalg.norm(forward) < 1e-12:
-        raise ValueError("look_at: eye and target coincide")
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        right = np.cross(forward, [1.0, 0.0, 0.0] if abs(forward[0]) < 0.9 else [0.0, 1.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([right, down, forward], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def orbit_poses(centre, distance: float, count: int, rng: np.random.Generator,

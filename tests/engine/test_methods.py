@@ -22,7 +22,7 @@ class CentroidBoxes:
         self.frames = 0
 
     def step(self, frame) -> StepReport:
-        from engine.camera import backproject
+        from kernels.common.camera import backproject
 
         for instance_id in np.unique(frame.instance):
             if instance_id == 0:
