@@ -5,14 +5,15 @@ import os
 from pathlib import Path
 from typing import Any
 
-from engine.datasets import replica, scannet
+from engine.datasets import folder, replica, scannet, tum
 from engine.datasets.errors import DatasetError
 from engine.datasets.intrinsics_spec import IntrinsicsSpec
 from engine.datasets.sequence import Sequence
 
-LAYOUTS = ("priormap", "replica", "scannet")
+LAYOUTS = ("priormap", "replica", "scannet", "tum", "folder")
 """'priormap': vMAP Replica files + scene.json; 'replica': vMAP Replica files, intrinsics given
-separately; 'scannet': SensReader export + instance-filt/label-filt."""
+separately; 'scannet': SensReader export + instance-filt/label-filt; 'tum': TUM RGB-D + masks/
+(tum.py); 'folder': rgb/, depth/, masks/, poses.txt, intrinsics.json (folder.py)."""
 
 
 def detect_layout(path: str | os.PathLike) -> str:
@@ -26,8 +27,13 @@ def detect_layout(path: str | os.PathLike) -> str:
         return "replica"
     if (path / scannet.COLOR[0]).is_dir() and (path / scannet.POSE[0]).is_dir():
         return "scannet"
+    if tum.is_tum(path):  # [viewer hook: TUM RGB-D layout]
+        return "tum"
+    if folder.is_folder_layout(path):  # [viewer hook: user "folder" layout]
+        return "folder"
     raise DatasetError(path, None, "unknown dataset layout: expected scene.json (priormap), rgb/ with "
-                                   "traj_w_c.txt (vMAP Replica) or color/ with pose/ (ScanNet export)")
+                                   "traj_w_c.txt (vMAP Replica), color/ with pose/ (ScanNet export), rgb.txt with "
+                                   "depth.txt (TUM RGB-D) or rgb/, masks/ with poses.txt (folder layout)")
 
 
 def open_sequence(path: str | os.PathLike, layout: str = "auto", intrinsics: IntrinsicsSpec | None = None,
@@ -44,10 +50,15 @@ def open_sequence(path: str | os.PathLike, layout: str = "auto", intrinsics: Int
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be 'auto' or one of {LAYOUTS}, got {layout!r}")
     allowed = {"priormap": {"background_classes"}, "replica": {"background_classes", "depth_scale"},
-               "scannet": {"background_classes", "depth_scale", "skip_invalid_poses"}}[layout]
+               "scannet": {"background_classes", "depth_scale", "skip_invalid_poses"},
+               "tum": {"background_classes", "depth_scale", "max_difference", "max_pose_gap"},
+               "folder": {"background_classes", "depth_scale"}}[layout]
     unknown = set(options) - allowed
     if unknown:
         raise TypeError(f"open_sequence(layout={layout!r}) does not take {sorted(unknown)}; it takes {sorted(allowed)}")
+    if layout in ("tum", "folder"):  # [viewer hook: TUM RGB-D and user "folder" layouts]
+        reader = tum.TUMSequence if layout == "tum" else folder.FolderSequence
+        return reader(path, intrinsics=intrinsics, **options)
     if layout == "scannet":
         if intrinsics is not None:
             raise TypeError("ScanNet sequences carry their intrinsics (intrinsic/); do not pass intrinsics=")

@@ -66,3 +66,46 @@ def read_matrix(path: Path, frame: int | None, shapes: tuple[tuple[int, int], ..
         wanted = " or ".join(f"{r}x{c}" for r, c in shapes)
         raise DatasetError(path, frame, f"expected a {wanted} matrix, got rows of lengths {[len(r) for r in rows]}")
     return np.array(rows, dtype=np.float64)
+
+
+UNIT_QUATERNION_TOLERANCE = 1e-3
+"""Largest |‖q‖ - 1| accepted for a TUM pose quaternion (TUM writes 4 decimals: ~1e-4); the
+quaternion is normalised after the check. A larger deviation is a scaled or corrupt row."""
+
+
+def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """A TUM RGB-D trajectory (groundtruth.txt): `timestamp tx ty tz qx qy qz qw` per line.
+
+    Lines starting with '#' and blank lines are skipped. Returns (timestamps [N] seconds,
+    T_wc [N, 4, 4] float64, 1-based line number of each row). Timestamps must increase strictly.
+    Errors name the file and, as `frame`, the row's position among the pose rows.
+    """
+    from scipy.spatial.transform import Rotation
+
+    timestamps, poses, lines = [], [], []
+    for line_number, line in enumerate(_read_text(path, None).splitlines(), start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        row = len(poses)
+        numbers = _parse_numbers(path, row, text, f"line {line_number}")
+        if len(numbers) != 8:
+            raise DatasetError(path, row, f"line {line_number} has {len(numbers)} numbers, expected 8 "
+                                          "(timestamp tx ty tz qx qy qz qw)")
+        if not np.all(np.isfinite(numbers)):
+            raise DatasetError(path, row, f"line {line_number}: non-finite value (NaN or inf)")
+        timestamp, translation, quaternion = numbers[0], np.array(numbers[1:4]), np.array(numbers[4:8])
+        norm = float(np.linalg.norm(quaternion))
+        if abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE:
+            raise DatasetError(path, row, f"line {line_number}: quaternion (qx qy qz qw) has norm {norm:.6f}, "
+                                          f"not 1 (tolerance {UNIT_QUATERNION_TOLERANCE:g}): not a rotation")
+        if timestamps and not timestamp > timestamps[-1]:
+            raise DatasetError(path, row, f"line {line_number}: timestamp {timestamp!r} does not increase "
+                                          f"(previous row: {timestamps[-1]!r})")
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_quat(quaternion / norm).as_matrix()  # scipy: scalar-last, as TUM
+        pose[:3, 3] = translation
+        timestamps.append(timestamp)
+        poses.append(check_pose(path, row, pose))
+        lines.append(line_number)
+    return np.array(timestamps, np.float64), np.array(poses, np.float64).reshape(-1, 4, 4), lines

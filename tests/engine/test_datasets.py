@@ -218,7 +218,7 @@ def test_layout_auto_detection(tmp_path, sequence_dir):
     expect_error(lambda: open_sequence(tmp_path / "nope"), "nope", None, "not found")
     expect_error(lambda: open_sequence(root, layout="priormap"), "scene.json", None, "not found")
     with pytest.raises(ValueError, match="layout must be"):
-        open_sequence(root, layout="tum")
+        open_sequence(root, layout="kitti")  # (was "tum", now a layout: engine/datasets/tum.py)
     with pytest.raises(TypeError, match="skip_invalid_poses"):
         open_sequence(root, layout="replica", intrinsics=f"{FX},{FY},{CX},{CY},{W},{H}", skip_invalid_poses=True)
 
