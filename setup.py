@@ -22,5 +22,6 @@ setup(
         "tqdm>=4.66",
         "matplotlib>=3.8,<4",
     ],
-    extras_require={"test": ["pytest>=8,<10"]},
+    # viewer: rerun's SDK, viewer and .rrd reader (the API moves between minor versions: pinned to one)
+    extras_require={"test": ["pytest>=8,<10"], "viewer": ["rerun-sdk>=0.46,<0.47"]},
 )

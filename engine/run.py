@@ -12,6 +12,8 @@ Run folder:
   priors.json            with a library (priors.library): per object, retrieval/registration
                          attempts and the entry it was initialised from
   meshes_frame_<i>/      intermediate meshes when meshing.every_n_frames > 0
+  scene.glb              all meshes as one glTF scene, a node per object (engine/scene_export.py)
+  plots/                 loss curves, ms per frame by phase, objects over time (engine/run_plots.py)
 """
 import dataclasses
 import json
@@ -27,7 +29,11 @@ from engine.atomic_io import write_json, write_text, write_with
 from engine.backend import select
 from engine.config import MapperConfig, to_dict
 from engine.datasets import open_sequence
+from engine.datasets.instance_names import instance_class_names
 from engine.meshing import scene_mesh
+from engine.run_plots import plot_run
+from engine.scene_export import write_scene_glb
+from engine.viewer import object_boxes
 
 METHODS = ("ours", "tsdf")
 
@@ -72,7 +78,9 @@ def _summary(per_frame: list[dict]) -> dict:
 
 def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours", frames: int | None = None,
                 resume: bool = False, layout: str = "auto", intrinsics=None, progress: bool = True,
-                log=print) -> RunResult:
+                log=print, recorder=None) -> RunResult:
+    """recorder: an engine.viewer.RunRecorder fed every frame (None: nothing is logged); the caller
+    opens and closes it."""
     if method not in METHODS:
         raise RunError(f"--method must be one of {METHODS}, got {method!r}")
     out_dir = Path(out_dir)
@@ -131,6 +139,8 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
         write_text(out_dir / "losses.jsonl", "".join(json.dumps(row) + "\n" for row in loss_log))
 
     skipped_logged: set[int] = set()
+    if recorder is not None:  # [viewer hook 1/4: engine.viewer RunRecorder.begin]
+        recorder.begin(sequence.path.name, sequence.intrinsics, total)
     run_start = time.perf_counter()
     with _progress(total, progress) as bar:
         task = bar.add_task("frames", total=total, completed=start_frame, rate=0.0)
@@ -161,8 +171,17 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
             meshing_every = config.meshing.every_n_frames
             if method == "ours" and meshing_every and (index + 1) % meshing_every == 0 and index + 1 < total:
                 mesh_start = time.perf_counter()
-                _write_meshes(out_dir / f"meshes_frame_{index + 1}", mapper, backend.warp_device, write_scene=False)
+                snapshot = _write_meshes(out_dir / f"meshes_frame_{index + 1}", mapper, backend.warp_device,
+                                         write_scene=False)
                 timings["meshing"] = (time.perf_counter() - mesh_start) * 1e3
+                if recorder is not None:  # [viewer hook 2/4: the --mesh-every meshes]
+                    recorder.log_meshes(index, snapshot)
+            if recorder is not None:  # [viewer hook 3/4: one call per frame; its cost is the 'viewer' phase]
+                viewer_start = time.perf_counter()
+                boxes = object_boxes(mapper.records.values(), instance_class_names(sequence)) \
+                    if method == "ours" else []
+                recorder.log_frame(frame, boxes, loss_log[-1] if method == "ours" else None, timings)
+                timings["viewer"] = (time.perf_counter() - viewer_start) * 1e3
             per_frame.append(timings)
             every = config.checkpoint.every_n_frames
             if method == "ours" and every and (index + 1) % every == 0 and index + 1 < total:
@@ -182,6 +201,11 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     timings = {"per_frame": per_frame, "mean": _summary(per_frame), "final_meshing_ms": final_meshing_ms,
                "frames": total, "method": method, "backend": config.backend}
     write_json(out_dir / "timings.json", timings)
+    # [results-out hook: scene.glb and plots/, both made from the run folder's files]
+    write_scene_glb(out_dir, instance_class_names(sequence))
+    plot_run(out_dir)
+    if recorder is not None:  # [viewer hook 4/4: final meshes, library entries, summary]
+        recorder.finish(out_dir)
     return RunResult(out_dir, total, meshes, timings)
 
 
@@ -190,9 +214,9 @@ def _remove_previous_outputs(out_dir: Path) -> None:
     if not out_dir.is_dir():
         return
     for name in ("checkpoint.npz", "scene.ply", "background.ply", "timings.json", "losses.jsonl", "config.json",
-                 "priors.json"):
+                 "priors.json", "scene.glb"):
         (out_dir / name).unlink(missing_ok=True)
-    for folder in [out_dir / "meshes", out_dir / "eval", *out_dir.glob("meshes_frame_*")]:
+    for folder in [out_dir / "meshes", out_dir / "eval", out_dir / "plots", *out_dir.glob("meshes_frame_*")]:
         if folder.is_dir():
             shutil.rmtree(folder)
 

@@ -14,7 +14,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("dataset", help="sequence folder (priormap / vMAP Replica / ScanNet export layout)")
+    parser.add_argument("dataset", help="sequence folder (priormap / vMAP Replica / ScanNet export / TUM RGB-D / "
+                                        "folder layout; README 'Your own data')")
     parser.add_argument("--out", required=True, help="run folder to write")
     parser.add_argument("--method", choices=("ours", "tsdf"), default="ours",
                         help="ours: neural object models; tsdf: one Open3D TSDF volume per object (5 mm voxels)")
@@ -26,11 +27,11 @@ def parse_args(argv):
                         help="JSON file with MapperConfig fields to override (partial; see engine/config.py)")
     parser.add_argument("--preset", choices=("paper", "fast"), default="paper",
                         help="paper: the paper's settings; fast: reduced rays/steps for a 2-core CPU demo")
-    parser.add_argument("--layout", choices=("auto", "priormap", "replica", "scannet"), default="auto",
+    parser.add_argument("--layout", choices=("auto", "priormap", "replica", "scannet", "tum", "folder"), default="auto",
                         help="dataset layout (auto-detected by default)")
     parser.add_argument("--intrinsics", default=None,
                         help="intrinsics JSON (fx, fy, cx, cy in pixels; width, height) for Replica folders "
-                             "without scene.json")
+                             "without scene.json, or to override TUM's Freiburg defaults / a folder's intrinsics.json")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.npz")
     parser.add_argument("--checkpoint-every", type=int, default=None, help="frames between checkpoints (0 = never)")
     parser.add_argument("--mesh-every", type=int, default=None, help="also extract meshes every N frames (0 = end only)")
@@ -44,6 +45,14 @@ def parse_args(argv):
                         help="do not add views rendered from retrieved models to their keyframes")
     parser.add_argument("--freeze-prior-grids", action="store_true",
                         help="also freeze the grids of initialised objects (fixed library models)")
+    # [viewer hook: flags of engine.viewer.open_run_recorder]
+    parser.add_argument("--viewer", choices=("rerun",), default=None,
+                        help="watch the run live in a rerun viewer (spawned, or --viewer-url); without a display "
+                             "the recording goes to RUN_DIR/recording.rrd instead")
+    parser.add_argument("--viewer-url", default=None,
+                        help="stream to a rerun viewer already running there (rerun+http://HOST:9876/proxy)")
+    parser.add_argument("--record", default=None,
+                        help="write a rerun recording (.rrd) of the run, no display needed; open it with `rerun FILE`")
     return parser.parse_args(argv)
 
 
@@ -53,7 +62,10 @@ def main(argv=None) -> int:
     from engine.config import ConfigError, load_config
     from engine.datasets import DatasetError
     from engine.run import RunError, reconstruct
+    from engine.viewer import ViewerError, open_run_recorder
+    recorder = None
     try:
+        recorder = open_run_recorder(args.viewer, args.record, out_dir=args.out, viewer_url=args.viewer_url)
         overrides = {"seed": args.seed, "backend": args.backend}
         config = load_config(args.config, preset=None if args.preset == "paper" else args.preset, **overrides)
         if args.checkpoint_every is not None:
@@ -71,18 +83,25 @@ def main(argv=None) -> int:
         intrinsics = args.intrinsics
         result = reconstruct(args.dataset, args.out, config=config, method=args.method, frames=args.frames,
                              resume=args.resume, layout=args.layout, intrinsics=intrinsics,
-                             progress=not args.no_progress)
-    except (BackendUnavailable, ConfigError, DatasetError, RunError) as error:
+                             progress=not args.no_progress, recorder=recorder)
+    except (BackendUnavailable, ConfigError, DatasetError, RunError, ViewerError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    finally:
+        if recorder is not None:
+            recorder.close()
     mean = result.timings["mean"]
     print(f"reconstructed {result.frames} frames, {sum(m is not None for m in result.meshes.values())} object meshes, "
           f"{mean.get('total_ms', 0):.1f} ms/frame")
-    for name in ("config.json", "meshes", "scene.ply", "timings.json", "losses.jsonl", "checkpoint.npz",
+    for name in ("config.json", "meshes", "scene.ply", "scene.glb", "timings.json", "losses.jsonl", "checkpoint.npz",
                  "priors.json"):
         path = result.out_dir / name
         if path.exists():
             print(f"  {path}")
+    for path in sorted((result.out_dir / "plots").glob("*.png")):
+        print(f"  {path}")
+    if recorder is not None and recorder.record_path is not None:
+        print(f"  {recorder.record_path}")
     return 0
 
 

@@ -65,3 +65,10 @@ class InstanceNames:
             raise DatasetError(mask_file, frame, f"instance id(s) {unlisted} are not listed in {self.path}; "
                                                  "every id > 0 in the masks needs a class name there")
         return self._table[instance]
+
+
+def instance_class_names(sequence) -> dict[int, str]:
+    """Instance id -> class name of every instance the sequence knows so far (scene.json objects,
+    instances.json, and the class images of the frames read); ids without a named class are left out."""
+    return {instance: sequence.class_names[class_id] for instance, class_id in sequence.instance_classes.items()
+            if class_id in sequence.class_names}

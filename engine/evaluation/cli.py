@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from engine.evaluation.config import EvaluationConfig
+from engine.evaluation.error_meshes import DEFAULT_SCALE_M
 from engine.evaluation.metrics import EvaluationError
 
 
@@ -14,7 +15,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tools/evaluate.py",
         description="Accuracy / completion / completion ratio of a run's meshes against the GT, on seen parts "
-                    "and whole objects; writes RUN/eval/metrics.json, metrics.md, per_object.png.")
+                    "and whole objects; writes RUN/eval/metrics.json, metrics.md, per_object.png and "
+                    "error_obj_<id>.ply (each reconstructed object coloured by its distance to the GT).")
     parser.add_argument("run", type=Path, help="run folder written by tools/reconstruct.py (holds config.json)")
     parser.add_argument("--gt", type=Path, required=True,
                         help="ground truth: a sequence folder (holds scene.json) or a scene folder, in which case the "
@@ -36,12 +38,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-scene", action="store_true", help="skip the scene-level metrics")
     parser.add_argument("--backend", choices=("cpu", "gpu"), default=defaults.backend,
                         help="where the culling kernel runs (default %(default)s)")
+    # [viewer hook: error-coloured meshes and the evaluation recording, engine/evaluation/error_meshes.py]
+    parser.add_argument("--error-scale", type=float, default=100 * DEFAULT_SCALE_M,
+                        help="top of the error colour scale of eval/error_obj_<id>.ply, cm (default %(default)g)")
+    parser.add_argument("--record", type=Path, default=None,
+                        help="also write a rerun recording (.rrd) of GT and reconstruction side by side, coloured "
+                             "by error; open it with `rerun FILE`")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    from engine.evaluation.error_meshes import error_mesh_summary, object_errors, write_error_meshes
     from engine.evaluation.report import markdown_tables, write_outputs
     from engine.evaluation.run import evaluate_run
+    from engine.viewer.evaluation_recording import record_evaluation
+    from engine.viewer.recorder import ViewerError
     from kernels.warp.runtime import BackendUnavailable
 
     args = build_parser().parse_args(argv)
@@ -51,10 +62,18 @@ def main(argv: list[str] | None = None) -> int:
                                   tau_scene_m=args.tau_scene, frame_stride=args.frame_stride, seed=args.seed,
                                   backend=args.backend, evaluate_scene=not args.no_scene)
         metrics = evaluate_run(args.run, args.gt, config, progress=lambda message: print(message, file=sys.stderr))
-    except (EvaluationError, ValueError, BackendUnavailable) as error:
+        # [viewer hook: error meshes (+ their legend in metrics.json / metrics.md) and --record]
+        out_dir = args.out or args.run / "eval"
+        errors = object_errors(args.run, args.gt, scale_m=args.error_scale / 100)
+        metrics["error_meshes"] = error_mesh_summary(errors, write_error_meshes(errors, out_dir), args.error_scale / 100)
+        if args.record is not None:
+            record_evaluation(args.record, errors, metrics["error_meshes"])
+    except (EvaluationError, ValueError, BackendUnavailable, ViewerError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    paths = write_outputs(metrics, args.out or args.run / "eval")
+    paths = write_outputs(metrics, out_dir)
     print(markdown_tables(metrics))
-    print(f"wrote {paths['json']}, {paths['markdown']}, {paths['figure']}", file=sys.stderr)
+    print(f"wrote {paths['json']}, {paths['markdown']}, {paths['figure']}, "
+          f"{len(metrics['error_meshes']['objects'])} error meshes" +
+          (f", {args.record}" if args.record is not None else ""), file=sys.stderr)
     return 0

@@ -5,6 +5,7 @@ from pathlib import Path
 
 from engine.atomic_io import write_json, write_text, write_with
 from engine.evaluation.config import completion_ratio_key, threshold_label
+from engine.evaluation.error_meshes import legend_markdown  # [viewer hook]
 
 
 def _cell(value, digits: int = 2) -> str:
@@ -57,6 +58,8 @@ def markdown_tables(metrics: dict) -> str:
     lines += ["", "surface: " + metrics["protocols"]["surface"] + "; vertex: " + metrics["protocols"]["vertex"]
               + f"; seen parts culled with tau = {100 * metrics['config']['tau_object_m']:g} cm (objects), "
               f"{100 * metrics['config']['tau_scene_m']:g} cm (scene)."]
+    if metrics.get("error_meshes"):  # [viewer hook: legend of eval/error_obj_<id>.ply]
+        lines += ["", legend_markdown(metrics["error_meshes"]).rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
