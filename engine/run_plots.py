@@ -40,6 +40,7 @@ def _read_loss_rows(run_dir: Path) -> list[dict]:
 
 def plot_losses(rows: list[dict], path: Path) -> Path | None:
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     series: dict[str, tuple[list, list]] = {}
     for row in rows:
@@ -57,12 +58,14 @@ def plot_losses(rows: list[dict], path: Path) -> Path | None:
         axis.set_yscale("log")
         axis.set_title(f"{term} loss (last step of each frame)")
         axis.set_xlabel("frame")
+        axis.xaxis.set_major_locator(MaxNLocator(integer=True))
     axes[0, 0].legend(fontsize=7, ncol=2)
     return _save(figure, path)
 
 
 def plot_timings(timings: dict, path: Path) -> Path | None:
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     rows = timings.get("per_frame", [])
     if not rows:
@@ -75,6 +78,17 @@ def plot_timings(timings: dict, path: Path) -> Path | None:
               for phase, stack in zip(phases, stacks)]
     figure, axis = plt.subplots(figsize=(10, 4.5))
     axis.stackplot(frames, stacks, labels=labels)
+    totals = np.sum(stacks, axis=0)
+    # A kernel compile or a registration can take 100x a usual frame: clip the axis to keep the
+    # usual frames readable and write the clipped totals on the plot.
+    top = 3.0 * float(np.median(totals))
+    if totals.max() > top > 0:
+        axis.set_ylim(0, top)
+        for frame, total in zip(frames, totals):
+            if total > top:
+                axis.annotate(f"{total / 1e3:.1f} s", (frame, top), xytext=(0, -12), textcoords="offset points",
+                              ha="center", fontsize=7)
+    axis.xaxis.set_major_locator(MaxNLocator(integer=True))
     axis.set_xlabel("frame")
     axis.set_ylabel("ms")
     axis.set_title(f"ms per frame by phase ({timings.get('method', '?')}, {timings.get('backend', '?')}; "
@@ -83,21 +97,29 @@ def plot_timings(timings: dict, path: Path) -> Path | None:
     return _save(figure, path)
 
 
-def plot_objects(rows: list[dict], priors: dict | None, path: Path) -> Path | None:
-    import matplotlib.pyplot as plt
-
-    if not rows:
-        return None
+def objects_over_time(rows: list[dict], priors: dict | None) -> tuple[list, np.ndarray, list, list]:
+    """(frames, objects created so far, boxes grown in the frame, objects initialised from the library
+    so far) per losses.jsonl row; the background model (id 0) is not counted. Library outcomes come
+    from priors.json when given, else from the rows' `priors` attempts."""
     frames = [row["frame"] for row in rows]
     created = np.cumsum([len([i for i in row.get("created", []) if int(i) != 0]) for row in rows])
     grew = [len([i for i in row.get("grew", []) if int(i) != 0]) for row in rows]
     if priors is not None:
-        initialised_at = [attempt["frame_index"] for status in priors.values() for attempt in status["attempts"]
-                          if attempt["success"]]
+        attempts = [attempt for status in priors.values() for attempt in status["attempts"]]
     else:
-        initialised_at = [attempt["frame_index"] for row in rows for attempt in row.get("priors", [])
-                          if attempt["success"]]
+        attempts = [attempt for row in rows for attempt in row.get("priors", [])]
+    initialised_at = [attempt["frame_index"] for attempt in attempts if attempt["success"]]
     initialised = [sum(1 for f in initialised_at if f <= frame) for frame in frames]
+    return frames, created, grew, initialised
+
+
+def plot_objects(rows: list[dict], priors: dict | None, path: Path) -> Path | None:
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    if not rows:
+        return None
+    frames, created, grew, initialised = objects_over_time(rows, priors)
     figure, axis = plt.subplots(figsize=(10, 4))
     axis.step(frames, created, where="post", label="objects created (total)")
     axis.step(frames, initialised, where="post", label="initialised from the library (total)")
@@ -105,6 +127,8 @@ def plot_objects(rows: list[dict], priors: dict | None, path: Path) -> Path | No
     axis.set_xlabel("frame")
     axis.set_ylabel("objects")
     axis.set_title("objects over time")
+    axis.xaxis.set_major_locator(MaxNLocator(integer=True))
+    axis.yaxis.set_major_locator(MaxNLocator(integer=True))
     axis.legend(fontsize=8, loc="upper left")
     return _save(figure, path)
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from matplotlib import colormaps
 
 from engine.atomic_io import write_with
 from engine.datasets import open_sequence
@@ -28,8 +29,6 @@ LEGEND_STOPS = 5
 
 def error_colours(distances_m: np.ndarray, scale_m: float) -> np.ndarray:
     """uint8 RGBA [N, 4] of distances through COLORMAP over [0, scale_m], clipped."""
-    from matplotlib import colormaps
-
     fraction = np.clip(np.asarray(distances_m, np.float64) / scale_m, 0.0, 1.0)
     return np.rint(colormaps[COLORMAP](fraction) * 255).astype(np.uint8)
 

@@ -23,6 +23,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 import trimesh
+from matplotlib import colormaps
 from scipy.spatial.transform import Rotation
 
 from engine.camera import Intrinsics
@@ -35,8 +36,6 @@ BACKGROUND_ID = 0
 
 def instance_colour(instance_id: int) -> tuple[int, int, int]:
     """A distinct, stable RGB colour per instance id (matplotlib's tab20, then tab20b)."""
-    from matplotlib import colormaps
-
     palette = list(colormaps["tab20"].colors) + list(colormaps["tab20b"].colors)
     red, green, blue = palette[(int(instance_id) - 1) % len(palette)][:3]
     return int(round(255 * red)), int(round(255 * green)), int(round(255 * blue))
