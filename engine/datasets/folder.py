@@ -27,7 +27,7 @@ from engine.datasets.errors import DatasetError
 from engine.datasets.instance_names import InstanceNames
 from engine.datasets.intrinsics_spec import IntrinsicsSpec, parse_intrinsics, read_intrinsics_json
 from engine.datasets.mask_files import MaskFileSequence
-from engine.datasets.poses import _parse_numbers, _read_text, check_pose, read_tum_trajectory
+from engine.datasets.poses import _read_text, read_trajectory, read_tum_trajectory
 
 RGB, DEPTH, MASKS = "rgb", "depth", "masks"
 POSES = "poses.txt"
@@ -80,21 +80,14 @@ def _check_same_names(path: Path, folder: str, names: list[str]) -> None:
 
 
 def read_pose_rows(path: Path, count: int) -> np.ndarray:
-    """poses.txt in either form, one line per frame -> T_wc [count, 4, 4]."""
-    rows = [(n, line.split()) for n, line in enumerate(_read_text(path, None).splitlines(), start=1)
-            if line.strip() and not line.lstrip().startswith("#")]
-    widths = {len(tokens) for _, tokens in rows}
-    if widths == {8}:
+    """poses.txt in either form (told by the first line's count of numbers), one line per frame ->
+    T_wc [count, 4, 4]."""
+    first = next((line.split() for line in _read_text(path, None).splitlines()
+                  if line.strip() and not line.lstrip().startswith("#")), [])
+    if len(first) == 8:
         _, poses, _ = read_tum_trajectory(path)
     else:
-        poses = []
-        for row, (line_number, tokens) in enumerate(rows):
-            if len(tokens) != 16:
-                raise DatasetError(path, row, f"line {line_number} has {len(tokens)} numbers; every line must hold "
-                                              "16 (row-major 4x4 T_wc) or every line 8 (timestamp tx ty tz qx qy qz qw)")
-            numbers = _parse_numbers(path, row, " ".join(tokens), f"line {line_number}")
-            poses.append(check_pose(path, row, np.array(numbers, np.float64).reshape(4, 4)))
-        poses = np.array(poses, np.float64).reshape(-1, 4, 4)
+        poses = read_trajectory(path, comments=True)
     if len(poses) != count:
         raise DatasetError(path, min(len(poses), count), f"{len(poses)} pose lines for {count} frames (rgb/); "
                                                          "poses.txt needs exactly one line per frame, in frame order")

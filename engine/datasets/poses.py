@@ -33,20 +33,29 @@ def check_pose(path: Path, frame: int | None, T: np.ndarray) -> np.ndarray:
         raise DatasetError(path, frame, str(error)) from error
 
 
-def read_trajectory(path: Path, validate: bool = True) -> np.ndarray:
+def _numeric_rows(path: Path, width: int, form: str, comments: bool):
+    """(row, line number, numbers) of every non-empty line (and, with `comments`, not starting with
+    '#') of a text file holding `width` numbers per line; `form` names the line format in errors."""
+    row = 0
+    for line_number, line in enumerate(_read_text(path, None).splitlines(), start=1):
+        text = line.strip()
+        if not text or (comments and text.startswith("#")):
+            continue
+        numbers = _parse_numbers(path, row, text, f"line {line_number}")
+        if len(numbers) != width:
+            raise DatasetError(path, row, f"line {line_number} has {len(numbers)} numbers, expected {width} ({form})")
+        yield row, line_number, numbers
+        row += 1
+
+
+def read_trajectory(path: Path, validate: bool = True, comments: bool = False) -> np.ndarray:
     """A vMAP `traj_w_c.txt`: one row-major 4x4 T_wc per non-empty line -> [N, 4, 4] float64.
 
-    Line i is frame i. With `validate`, every pose must be rigid (see `check_rigid`).
+    Line i is frame i. With `validate`, every pose must be rigid (see `check_rigid`); with
+    `comments`, lines starting with '#' are skipped (vMAP's own files have none).
     """
     poses = []
-    for line_number, line in enumerate(_read_text(path, None).splitlines()):
-        if not line.strip():
-            continue
-        frame = len(poses)
-        numbers = _parse_numbers(path, frame, line, f"line {line_number + 1}")
-        if len(numbers) != 16:
-            raise DatasetError(path, frame, f"line {line_number + 1} has {len(numbers)} numbers, expected 16 "
-                                            "(one row-major 4x4 T_wc per line)")
+    for frame, _, numbers in _numeric_rows(path, 16, "one row-major 4x4 T_wc per line", comments):
         pose = np.array(numbers, dtype=np.float64).reshape(4, 4)
         poses.append(check_pose(path, frame, pose) if validate else pose)
     return np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -83,15 +92,7 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray, list[int]]:
     from scipy.spatial.transform import Rotation
 
     timestamps, poses, lines = [], [], []
-    for line_number, line in enumerate(_read_text(path, None).splitlines(), start=1):
-        text = line.strip()
-        if not text or text.startswith("#"):
-            continue
-        row = len(poses)
-        numbers = _parse_numbers(path, row, text, f"line {line_number}")
-        if len(numbers) != 8:
-            raise DatasetError(path, row, f"line {line_number} has {len(numbers)} numbers, expected 8 "
-                                          "(timestamp tx ty tz qx qy qz qw)")
+    for row, line_number, numbers in _numeric_rows(path, 8, "timestamp tx ty tz qx qy qz qw", comments=True):
         if not np.all(np.isfinite(numbers)):
             raise DatasetError(path, row, f"line {line_number}: non-finite value (NaN or inf)")
         timestamp, translation, quaternion = numbers[0], np.array(numbers[1:4]), np.array(numbers[4:8])
