@@ -25,6 +25,9 @@ DEFAULT_SCALE_M = 0.02
 """Top of the colour scale: 2 cm, the range in which object errors vary (the paper's thresholds
 are 5 mm and 1 cm); larger distances take the top colour."""
 LEGEND_STOPS = 5
+GT_MAX_EDGE_M = 0.01
+"""GT meshes are subdivided to edges no longer than this before their vertices are coloured: the
+generator's GT is coarse (a table is 72 vertices), and vertex colours interpolate across a face."""
 
 
 def error_colours(distances_m: np.ndarray, scale_m: float) -> np.ndarray:
@@ -45,7 +48,8 @@ class ObjectErrors:
     instance_id: int
     name: str
     gt: trimesh.Trimesh
-    """GT mesh, vertices coloured by distance to the reconstruction (completion error)."""
+    """GT mesh (subdivided to GT_MAX_EDGE_M), vertices coloured by distance to the reconstruction
+    (completion error)."""
     reconstruction: trimesh.Trimesh | None
     """Reconstructed mesh, vertices coloured by distance to the GT (accuracy error); None if missing."""
     accuracy_m: np.ndarray | None
@@ -64,6 +68,8 @@ def object_errors(run_dir: str | Path, gt_dir: str | Path, scale_m: float = DEFA
     results = []
     for info in sorted(sequence.objects, key=lambda o: o.instance_id):
         gt = load_mesh(Path(info.mesh), f"GT object {info.instance_id} ({info.name})")
+        gt = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(gt.vertices, gt.faces, GT_MAX_EDGE_M, max_iter=20),
+                             process=False)
         rec = None
         if info.instance_id in reconstructed:
             rec = load_mesh(reconstructed[info.instance_id], f"reconstructed object {info.instance_id}")

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from engine.atomic_io import atomic_path
 from engine.evaluation.error_meshes import legend_markdown
 
@@ -24,9 +26,17 @@ def record_evaluation(path: str | Path, errors: list, summary: dict) -> Path:
     from engine.viewer.rerun_recorder import mesh_archetype
 
     path = Path(path)
+    # Both views look from the same eye (above and in front of the GT objects, z up) so the two
+    # sides line up.
+    vertices = np.concatenate([np.asarray(item.gt.vertices) for item in errors]) if errors else np.zeros((1, 3))
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    centre, size = 0.5 * (low + high), float(np.max(high - low)) or 1.0
+    eye = rrb.EyeControls3D(position=centre + size * np.array([-0.9, -1.3, 0.9]), look_target=centre, eye_up=(0, 0, 1))
     blueprint = rrb.Blueprint(rrb.Vertical(
-        rrb.Horizontal(rrb.Spatial3DView(origin="gt", name="ground truth: distance to the reconstruction"),
-                       rrb.Spatial3DView(origin="reconstruction", name="reconstruction: distance to the GT")),
+        rrb.Horizontal(rrb.Spatial3DView(origin="gt", name="ground truth: distance to the reconstruction",
+                                         eye_controls=eye),
+                       rrb.Spatial3DView(origin="reconstruction", name="reconstruction: distance to the GT",
+                                         eye_controls=eye)),
         rrb.TextDocumentView(origin="legend", name="colour scale"), row_shares=[4, 1]), collapse_panels=True)
     with atomic_path(path) as tmp:
         stream = rr.RecordingStream("priormap-evaluation")

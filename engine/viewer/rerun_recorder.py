@@ -69,7 +69,8 @@ def default_blueprint() -> rrb.Blueprint:
     images = "world/camera/image"
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="world", name="scene"),
+            # the depth image would also show as a point cloud here: the meshes and boxes read better alone
+            rrb.Spatial3DView(origin="world", contents=["+ $origin/**", f"- {images}/depth"], name="scene"),
             rrb.Vertical(
                 rrb.Horizontal(rrb.Spatial2DView(origin=images, contents=["$origin/rgb", "$origin/instance"],
                                                  name="colour + instances"),
@@ -79,7 +80,7 @@ def default_blueprint() -> rrb.Blueprint:
                 rrb.TextLogView(origin="events", name="events"),
                 row_shares=[3, 2, 2, 1]),
             column_shares=[3, 2]),
-        collapse_panels=True)
+        rrb.TimePanel(state="collapsed", timeline="frame"), collapse_panels=True)
 
 
 class RerunRecorder:

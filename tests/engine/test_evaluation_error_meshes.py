@@ -44,9 +44,13 @@ def test_reconstruction_vertices_are_coloured_by_their_distance_to_the_gt(scene,
     at_shift = np.isclose(expected, SHIFT_M)
     assert np.array_equal(colours[at_shift], np.repeat(error_colours([SHIFT_M], 0.02), at_shift.sum(), 0))
     assert not np.array_equal(error_colours([0.0], 0.02), error_colours([SHIFT_M], 0.02))
-    # the GT box is coloured by its distance to the reconstruction; the missing ball is all top colour
-    gt_expected = box_surface_distance(np.asarray(gt_box.vertices), center + (0, 0, SHIFT_M), half)
+    # the GT box, subdivided to 1 cm edges, is coloured by its distance to the reconstruction; the
+    # missing ball is all top colour
+    assert len(box.gt.vertices) > 10 * len(gt_box.vertices) and box.gt.edges_unique_length.max() <= 0.01 + 1e-9
+    assert np.isclose(box.gt.area, gt_box.area)
+    gt_expected = box_surface_distance(np.asarray(box.gt.vertices), center + (0, 0, SHIFT_M), half)
     assert np.allclose(box.completion_m, gt_expected, atol=1e-6)
+    assert np.array_equal(box.gt.visual.vertex_colors, error_colours(box.completion_m, 0.02))
     ball = errors[2]
     assert ball.reconstruction is None and np.all(np.isinf(ball.completion_m))
     assert np.all(np.asarray(ball.gt.visual.vertex_colors) == error_colours([1.0], 0.02))

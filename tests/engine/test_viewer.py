@@ -136,3 +136,33 @@ def test_open_run_recorder_flags(tmp_path, monkeypatch):
         recorder.close()
     with pytest.raises(ViewerError, match="--record"):
         open_run_recorder(viewer="rerun")
+
+
+def test_reconstruct_feeds_the_recorder_every_frame(smoke_scene, tmp_path):
+    from engine.config import load_config
+    from engine.run import reconstruct
+    from test_mapper import SMALL
+
+    config = load_config({**SMALL, "meshing": {"voxel_size_m": 0.01, "every_n_frames": 3}})
+    recorder = RerunRecorder(record=tmp_path / "run.rrd")
+    try:
+        reconstruct(smoke_scene / "seq0", tmp_path / "run", config=config, frames=FRAMES, progress=False,
+                    recorder=recorder)
+    finally:
+        recorder.close()
+    entities, frames, batches = read_recording(tmp_path / "run.rrd")
+    assert frames["/world/camera/image/rgb"] == list(range(FRAMES))
+    rows = [json.loads(line) for line in (tmp_path / "run" / "losses.jsonl").read_text().splitlines()]
+    sequence = open_sequence(smoke_scene / "seq0")
+    category = {info.instance_id: info.category for info in sequence.objects}
+    created = [i for row in rows for i in row["created"] if i != 0]
+    assert created, "the smoke objects are created within the first frames"
+    labels = column(batches["/world/objects"], "Boxes3D:labels")[-1]
+    assert sorted(labels) == sorted(f"{i} {category[i]}" for i in created)
+    for key in rows[-1]["losses"]:
+        name = "background" if key == "0" else f"obj_{key}"
+        assert frames[f"/losses/total/{name}"][-1] == FRAMES - 1
+    timings = json.loads((tmp_path / "run" / "timings.json").read_text())
+    assert all(row["viewer"] >= 0 for row in timings["per_frame"])
+    assert "/run/summary" in entities
+    assert {p.name for p in (tmp_path / "run" / "plots").iterdir()} == {"losses.png", "timings.png", "objects.png"}
