@@ -175,7 +175,7 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
                                          write_scene=False)
                 timings["meshing"] = (time.perf_counter() - mesh_start) * 1e3
                 if recorder is not None:  # [viewer hook 2/4: the --mesh-every meshes]
-                    recorder.log_meshes(index, snapshot)
+                    recorder.log_meshes(frame.index, snapshot)
             if recorder is not None:  # [viewer hook 3/4: one call per frame; its cost is the 'viewer' phase]
                 viewer_start = time.perf_counter()
                 boxes = object_boxes(mapper.records.values(), instance_class_names(sequence)) \

@@ -14,6 +14,7 @@ import numpy as np
 import trimesh
 
 from engine.atomic_io import write_with
+from engine.evaluation.run import load_mesh, reconstructed_object_paths
 
 SCENE_GLB = "scene.glb"
 Z_UP_NODE = "world_z_up"
@@ -27,10 +28,6 @@ def node_name(instance_id: int, class_name: str | None) -> str:
     return f"obj_{int(instance_id)}_{slug}"
 
 
-def _load(path: Path) -> trimesh.Trimesh:
-    return trimesh.load(path, process=False, force="mesh")
-
-
 def write_scene_glb(run_dir: str | Path, class_names: dict[int, str]) -> Path | None:
     """Write RUN/scene.glb from RUN/meshes/obj_<id>.ply and RUN/background.ply (atomically).
 
@@ -39,14 +36,13 @@ def write_scene_glb(run_dir: str | Path, class_names: dict[int, str]) -> Path | 
     run_dir = Path(run_dir)
     scene = trimesh.Scene()
     scene.graph.update(frame_from=scene.graph.base_frame, frame_to=Z_UP_NODE, matrix=Z_UP_TO_Y_UP)
-    meshes = sorted((int(path.stem.split("_")[1]), path) for path in (run_dir / "meshes").glob("obj_*.ply")
-                    if path.stem.split("_")[1].isdigit())
-    for instance_id, path in meshes:
+    for instance_id, path in sorted(reconstructed_object_paths(run_dir).items()):
         name = node_name(instance_id, class_names.get(instance_id))
-        scene.add_geometry(_load(path), node_name=name, geom_name=name, parent_node_name=Z_UP_NODE)
-    if (run_dir / "background.ply").is_file():
-        scene.add_geometry(_load(run_dir / "background.ply"), node_name="background", geom_name="background",
+        scene.add_geometry(load_mesh(path, f"object {instance_id}"), node_name=name, geom_name=name,
                            parent_node_name=Z_UP_NODE)
+    if (run_dir / "background.ply").is_file():
+        scene.add_geometry(load_mesh(run_dir / "background.ply", "background"), node_name="background",
+                           geom_name="background", parent_node_name=Z_UP_NODE)
     if not scene.geometry:
         return None
     target = run_dir / SCENE_GLB

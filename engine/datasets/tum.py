@@ -195,7 +195,8 @@ class TUMSequence(MaskFileSequence):
         self._files = []
         for position, i in enumerate(kept):
             rgb_file = path / rgb[i][1]
-            files = {"rgb": rgb_file, "depth": path / depth[paired[i]][1], "mask": path / MASKS / f"{rgb_file.stem}.png"}
+            files = {"rgb": rgb_file, "depth": path / depth[paired[i]][1],
+                     "mask": path / MASKS / f"{rgb_file.stem}.png"}
             for key, file in files.items():
                 if not file.is_file():
                     listed = {"rgb": f"{RGB_LIST} line {rgb[i][2]}", "depth": f"{DEPTH_LIST} line "

@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         # [viewer hook: error meshes (+ their legend in metrics.json / metrics.md) and --record]
         out_dir = args.out or args.run / "eval"
         errors = object_errors(args.run, args.gt, scale_m=args.error_scale / 100)
-        metrics["error_meshes"] = error_mesh_summary(errors, write_error_meshes(errors, out_dir), args.error_scale / 100)
+        error_paths = write_error_meshes(errors, out_dir)
+        metrics["error_meshes"] = error_mesh_summary(errors, error_paths, args.error_scale / 100)
         if args.record is not None:
             record_evaluation(args.record, errors, metrics["error_meshes"])
     except (EvaluationError, ValueError, BackendUnavailable, ViewerError) as error:

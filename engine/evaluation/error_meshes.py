@@ -120,7 +120,8 @@ def error_mesh_summary(errors: list[ObjectErrors], paths: dict[int, Path], scale
 def legend_markdown(summary: dict) -> str:
     """The colour-scale legend and per-object vertex errors, for metrics.md."""
     stops = summary["stops"]
-    header = "| distance to GT | " + " | ".join(f"{s['cm']:g} cm" for s in stops[:-1]) + f" | ≥ {stops[-1]['cm']:g} cm |"
+    header = ("| distance to GT | " + " | ".join(f"{s['cm']:g} cm" for s in stops[:-1])
+              + f" | ≥ {stops[-1]['cm']:g} cm |")
     colours = "| colour | " + " | ".join(f"`{s['hex']}`" for s in stops) + " |"
     lines = [f"**Error meshes** (`error_obj_<id>.ply`): each vertex of the reconstructed object coloured by its "
              f"distance to the GT surface, matplotlib colour map `{summary['colormap']}` from 0 (dark blue) to "

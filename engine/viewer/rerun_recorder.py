@@ -27,6 +27,7 @@ from matplotlib import colormaps
 from scipy.spatial.transform import Rotation
 
 from engine.camera import Intrinsics
+from engine.evaluation.run import load_mesh, reconstructed_object_paths
 from engine.viewer.objects import ObjectBox
 
 LOSS_TERMS = ("depth", "colour", "mask", "total")
@@ -133,7 +134,8 @@ class RerunRecorder:
         depth_mm = np.clip(np.rint(np.asarray(frame.depth[::stride, ::stride]) * 1000.0), 0, 65535).astype(np.uint16)
         stream.log("world/camera/image/depth", rr.DepthImage(depth_mm, meter=1000.0))
         instance = np.asarray(frame.instance[::stride, ::stride])
-        self._annotate([box.instance_id for box in boxes])
+        # every id in view gets its colour from its first frame on, before its object exists
+        self._annotate(np.unique(instance).tolist() + [box.instance_id for box in boxes])
         stream.log("world/camera/image/instance", rr.SegmentationImage(instance.astype(np.uint16), opacity=0.5))
         if boxes:
             quaternions = Rotation.from_matrix(np.stack([box.rotation for box in boxes])).as_quat()  # xyzw
@@ -165,11 +167,10 @@ class RerunRecorder:
 
     def finish(self, run_dir: Path) -> None:
         run_dir = Path(run_dir)
-        meshes = {}
-        for path in sorted((run_dir / "meshes").glob("obj_*.ply")):
-            meshes[int(path.stem.split("_")[1])] = trimesh.load(path, process=False, force="mesh")
+        meshes = {instance_id: load_mesh(path, f"object {instance_id}")
+                  for instance_id, path in reconstructed_object_paths(run_dir).items()}
         if (run_dir / "background.ply").is_file():
-            meshes[BACKGROUND_ID] = trimesh.load(run_dir / "background.ply", process=False, force="mesh")
+            meshes[BACKGROUND_ID] = load_mesh(run_dir / "background.ply", "background")
         self.log_meshes(self._last_frame, meshes)
         self._stream.log("run/summary", rr.TextDocument(run_summary(run_dir), media_type=rr.MediaType.MARKDOWN),
                          static=True)

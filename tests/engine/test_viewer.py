@@ -47,7 +47,8 @@ def test_object_boxes_are_the_records_boxes_in_the_world():
     signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
     corners_world = box.center + (signs * box.half_sizes) @ box.rotation.T
     corners_object = corners_world @ record.rotation.T + record.translation  # x_object = R x_world + t
-    assert np.allclose(corners_object.min(axis=0), record.lower) and np.allclose(corners_object.max(axis=0), record.upper)
+    assert np.allclose(corners_object.min(axis=0), record.lower)
+    assert np.allclose(corners_object.max(axis=0), record.upper)
 
 
 def make_run_folder(root, sequence):
@@ -59,7 +60,8 @@ def make_run_folder(root, sequence):
     trimesh.creation.box(extents=(2, 2, 0.01)).export(root / "background.ply")
     write_json(root / "timings.json", {"frames": FRAMES, "method": "ours", "backend": "cpu",
                                        "mean": {"warp_ms": 3.0, "optimisation_ms": 40.0, "total_ms": 43.0}})
-    write_json(root / "priors.json", {"1": {"retrieved": True, "registered": True, "entry": "mug_0413", "attempts": []}})
+    write_json(root / "priors.json",
+               {"1": {"retrieved": True, "registered": True, "entry": "mug_0413", "attempts": []}})
 
 
 def test_recording_of_smoke_frames_holds_every_entity_and_frame(smoke_scene, tmp_path):
