@@ -110,8 +110,10 @@ class FolderSequence(MaskFileSequence):
             camera, file_scale = read_intrinsics_json(path / INTRINSICS)
         depth_scale = depth_scale if depth_scale is not None else file_scale
         if depth_scale is None:
-            raise DatasetError(path / INTRINSICS, None, "field 'depth_scale' missing: declare the depth PNG value "
-                                                        "per metre (1000 for millimetres, 5000 as TUM)")
+            source = path / INTRINSICS if intrinsics is None else \
+                Path(intrinsics) if isinstance(intrinsics, (str, os.PathLike)) else path
+            raise DatasetError(source, None, "field 'depth_scale' missing: declare the depth PNG value per metre "
+                                             "(1000 for millimetres, 5000 as TUM)")
         self.names = frame_names(path)
         """Frame name (file stem) of each frame."""
         for folder in (DEPTH, MASKS):
