@@ -291,7 +291,8 @@ def test_smoke_scene_round_trip_through_folder_and_tum_layouts(smoke_scene, tmp_
     folder_root = write_folder(tmp_path / "folder", written, [f"{i:06d}" for i in range(len(frames))],
                                instances=instances)
     (folder_root / "intrinsics.json").write_text(json.dumps({**camera_json, "depth_scale": 1000.0}))
-    times = [1305031102.175304 + i / 30.0 for i in range(len(frames))]
+    # microsecond timestamps, as TUM writes them in rgb.txt: the ground-truth rows fall exactly on them
+    times = [round(1305031102.175304 + i / 30.0, 6) for i in range(len(frames))]
     tum_root = write_tum(tmp_path / "rgbd_dataset_freiburg1_smoke", written, times, [t + 0.004 for t in times],
                          times, [f.T_wc for f in frames], intrinsics=camera_json)
     (tum_root / "instances.json").write_text(json.dumps(instances))
