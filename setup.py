@@ -22,7 +22,8 @@ setup(
         "tqdm>=4.66",
         "matplotlib>=3.8,<4",
     ],
-    extras_require={"test": ["pytest>=8,<10"]},
+    # viewer: rerun's SDK, viewer and .rrd reader (the API moves between minor versions: pinned to one)
+    extras_require={"test": ["pytest>=8,<10"], "viewer": ["rerun-sdk>=0.46,<0.47"]},
     # the same commands as tools/*.py (thin wrappers over these mains)
     entry_points={"console_scripts": [
         "priormap-generate = scenes.cli:main",

@@ -350,6 +350,10 @@ class Mapper:
         return extract_mesh(self.background_group, 0, meshing.background_voxel_size_m,
                             meshing.background_max_lattice_side, warp_device)
 
+    def object_records(self) -> list[ObjectRecord]:
+        """The objects' records (boxes, object frames, library entries), by instance id."""
+        return [self.records[instance_id] for instance_id in sorted(self.records)]
+
     def report(self) -> dict:
         """priors.json (with a library): per object, retrieval/registration attempts and the entry used."""
         return {} if self.priors is None else {"priors.json": self.priors.report()}

@@ -16,6 +16,8 @@ Run folder:
   priors.json            with a library (priors.library): per object, retrieval/registration
                          attempts and the entry it was initialised from (method report)
   meshes_frame_<i>/      intermediate meshes when meshing.every_n_frames > 0 (methods with snapshots)
+  scene.glb              all meshes as one glTF scene, a node per object (engine/scene_export.py)
+  plots/                 loss curves, ms per frame by phase, objects over time (engine/run_plots.py)
 """
 import dataclasses
 import json
@@ -31,8 +33,13 @@ from kernels.common.atomic_io import write_json, write_text, write_with
 from engine.backend import select
 from engine.config import MapperConfig, to_dict
 from engine.datasets import open_sequence
+from engine.datasets.instance_names import instance_class_names
 from engine.meshing import scene_mesh
 from engine.methods.base import MethodError, method_info
+from engine.run_plots import plot_run
+from engine.scene_export import write_scene_glb
+from engine.viewer import object_boxes
+
 
 
 class RunError(RuntimeError):
@@ -75,10 +82,13 @@ def _summary(per_frame: list[dict]) -> dict:
 
 def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours", frames: int | None = None,
                 resume: bool = False, layout: str = "auto", intrinsics=None, progress: bool = True,
-                log=print) -> RunResult:
+                log=print, recorder=None) -> RunResult:
     """Run `method` (a registered name, engine.methods.base) over the first `frames` frames of
     `dataset` into the run folder `out_dir` (module docstring); `resume` continues an interrupted
-    run of a method that checkpoints. RunError when the run cannot start or resume as asked."""
+    run of a method that checkpoints. RunError when the run cannot start or resume as asked.
+
+    recorder: an engine.viewer.RunRecorder fed every frame (None: nothing is logged); the caller opens
+    and closes it."""
     try:
         info = method_info(method)
     except MethodError as error:
@@ -128,6 +138,8 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     def write_losses():
         write_text(out_dir / "losses.jsonl", "".join(json.dumps(row) + "\n" for row in loss_log))
 
+    if recorder is not None:
+        recorder.begin(sequence.path.name, sequence.intrinsics, total)
     run_start = time.perf_counter()
     with _progress(total, progress) as bar:
         task = bar.add_task("frames", total=total, completed=start_frame, rate=0.0)
@@ -146,8 +158,16 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
             timings["frame"] = index
             if capabilities.mesh_snapshots and _due(config.meshing.every_n_frames, index, total):
                 mesh_start = time.perf_counter()
-                _write_meshes(out_dir / f"meshes_frame_{index + 1}", mapper, backend.warp_device, write_scene=False)
+                snapshot = _write_meshes(out_dir / f"meshes_frame_{index + 1}", mapper, backend.warp_device,
+                                         write_scene=False)
                 timings["meshing"] = (time.perf_counter() - mesh_start) * 1e3
+                if recorder is not None:
+                    recorder.log_meshes(frame.index, snapshot)
+            if recorder is not None:  # its cost is the run's 'viewer' phase
+                viewer_start = time.perf_counter()
+                boxes = object_boxes(mapper.object_records(), instance_class_names(sequence))
+                recorder.log_frame(frame, boxes, loss_log[-1] if row is not None else None, timings)
+                timings["viewer"] = (time.perf_counter() - viewer_start) * 1e3
             per_frame.append(timings)
             if capabilities.resume and _due(config.checkpoint.every_n_frames, index, total):
                 save_checkpoint()
@@ -166,6 +186,11 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     timings = {"per_frame": per_frame, "mean": _summary(per_frame), "final_meshing_ms": final_meshing_ms,
                "frames": total, "method": method, "backend": config.backend}
     write_json(out_dir / "timings.json", timings)
+    # Both made from the run folder's own files.
+    write_scene_glb(out_dir, instance_class_names(sequence))
+    plot_run(out_dir)
+    if recorder is not None:
+        recorder.finish(out_dir)
     return RunResult(out_dir, total, meshes, timings)
 
 
@@ -180,9 +205,9 @@ def _remove_previous_outputs(out_dir: Path) -> None:
     if not out_dir.is_dir():
         return
     for name in ("checkpoint.npz", "scene.ply", "background.ply", "timings.json", "losses.jsonl", "config.json",
-                 "priors.json"):
+                 "priors.json", "scene.glb"):
         (out_dir / name).unlink(missing_ok=True)
-    for folder in [out_dir / "meshes", out_dir / "eval", *out_dir.glob("meshes_frame_*")]:
+    for folder in [out_dir / "meshes", out_dir / "eval", out_dir / "plots", *out_dir.glob("meshes_frame_*")]:
         if folder.is_dir():
             shutil.rmtree(folder)
 

@@ -22,9 +22,10 @@ from typing import Iterable, Mapping
 import numpy as np
 import trimesh
 
-from kernels.common.camera import backproject
 from engine.config import MapperConfig, TSDFConfig
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
+from engine.objects import ObjectRecord
+from kernels.common.camera import backproject
 
 Box = tuple[np.ndarray, np.ndarray]
 
@@ -186,6 +187,13 @@ class TSDFObjectMapper:
     def background_mesh(self, warp_device: str = "cpu") -> trimesh.Trimesh | None:
         """The background mesh (world frame, vertex colours), or None when nothing was fused."""
         return None if self.background is None else self._extract(self.background)
+
+    def object_records(self) -> list[ObjectRecord]:
+        """The known boxes (world axis-aligned) of the objects fused so far."""
+        return [ObjectRecord(instance_id=instance_id, slot=row, created_frame=0, lower=np.asarray(low, np.float64),
+                             upper=np.asarray(high, np.float64))
+                for row, (instance_id, (low, high)) in enumerate(sorted(self.object_boxes.items()))
+                if instance_id in self.volumes]
 
     def report(self) -> dict:
         return {}

@@ -8,6 +8,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from engine.evaluation.config import completion_ratio_key, threshold_label
+from engine.evaluation.error_meshes import legend_markdown
 from kernels.common.atomic_io import write_json, write_text, write_with
 
 
@@ -61,6 +62,8 @@ def markdown_tables(metrics: dict) -> str:
     lines += ["", "surface: " + metrics["protocols"]["surface"] + "; vertex: " + metrics["protocols"]["vertex"]
               + f"; seen parts culled with tau = {100 * metrics['config']['tau_object_m']:g} cm (objects), "
               f"{100 * metrics['config']['tau_scene_m']:g} cm (scene)."]
+    if metrics.get("error_meshes"):
+        lines += ["", legend_markdown(metrics["error_meshes"]).rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 

@@ -9,6 +9,7 @@ method it runs, only what the method can do (`Capabilities`).
         report = method.step(frame)          # StepReport: timings, losses, events, log lines
     method.meshes(warp_device)              # {instance id: mesh or None}
     method.background_mesh(warp_device)     # mesh or None
+    method.object_records()                 # the modelled objects' boxes (the viewer draws them)
     method.report()                         # {file name: JSON}, extra run-folder outputs
     method.state_dict() / load_state_dict(arrays, header)   # capabilities.resume only
 
@@ -95,6 +96,11 @@ class Method(Protocol):
 
     def background_mesh(self, warp_device: str = "cpu"):
         """The background's (instance 0) world-frame mesh, or None."""
+
+    def object_records(self) -> list:
+        """The objects modelled so far, each with `instance_id`, its box `lower`/`upper` in the object
+        frame, the world -> object `rotation`/`translation` and `prior_entry` (engine.objects.ObjectRecord);
+        [] for a method without per-object boxes. The viewer draws them."""
 
     def report(self) -> dict[str, Any]:
         """Extra run-folder outputs: file name -> JSON-serialisable content (e.g. priors.json)."""
