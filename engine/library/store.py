@@ -10,7 +10,10 @@ Layout of a library root::
 
 An entry is written into a hidden temporary directory beside its final place and renamed into place
 in one step, so a reader never sees half an entry and a killed writer leaves only a hidden
-`.tmp-*` directory that `names()` ignores. `entry.json` carries the sha256 of `arrays.npz` and of
+`.tmp-*` directory that `names()` ignores (and the next writer removes). Writers hold the library's
+lock (`Library.writing`: `fcntl.flock` on `<root>/.lock`, which exists only while held and names
+the holder's PID), so the existence check and the rename of `add` are one step: of two processes
+adding one name, one adds it and the other is told it exists. Readers take no lock. `entry.json` carries the sha256 of `arrays.npz` and of
 its own canonical JSON (sorted keys, no spaces, without the checksum block); both are verified on
 every load. Floats in JSON are written with Python's shortest round-trip repr, so a loaded entry
 is bit-identical to the saved one.
@@ -21,15 +24,21 @@ T_world_object; `LibraryEntry.world_to_cube(T_world_object)` is then the 3x4 map
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
+import fcntl
 import hashlib
 import io
 import json
 import os
 import re
 import shutil
+import socket
+import sys
 import tempfile
+import threading
+import time
 import warnings
 from pathlib import Path
 from typing import Iterable
@@ -47,10 +56,18 @@ ARRAYS_FILE = "arrays.npz"
 PARAMETER_GROUPS = ("grid_shape", "grid_color", "mlp_geometry", "mlp_color")
 FPFH_DIMENSION = 33
 _NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+LOCK_FILE = ".lock"
+LOCK_WAIT_S = 60.0
+"""How long a writer waits for another writer's lock (seconds); an add holds it for one entry's write."""
+_LEFTOVER_PREFIXES = (".tmp-", ".trash-")
 
 
 class LibraryError(RuntimeError):
     """A library entry is missing, corrupt, of another format version, or incompatible."""
+
+
+class LibraryLocked(LibraryError):
+    """Another process holds the library's writer lock (the message names its PID)."""
 
 
 class LibraryWarning(UserWarning):
@@ -414,6 +431,8 @@ class Library:
         elif not self.root.is_dir():
             raise LibraryError(f"{self.root}: library directory does not exist")
         self._cache: dict[str, tuple[tuple, LibraryEntry]] = {}
+        self._thread_lock = threading.RLock()
+        self._lock_depth = 0
 
     def path(self, name: str) -> Path:
         if not isinstance(name, str) or not _NAME_PATTERN.match(name):
@@ -432,36 +451,122 @@ class Library:
     def __len__(self) -> int:
         return len(self.names())
 
-    def add(self, entry: LibraryEntry, overwrite: bool = False) -> Path:
-        """Write `entry` atomically as <root>/<entry.name>; an existing entry is an error unless overwrite."""
-        target = self.path(entry.name)
-        if target.exists() and not overwrite:
-            raise LibraryError(f"{target}: entry exists (pass overwrite=True to replace it)")
-        meta_bytes, array_bytes = encode_entry(entry)
-        staging = Path(tempfile.mkdtemp(prefix=f".tmp-{entry.name}-", dir=self.root))
+    @contextlib.contextmanager
+    def writing(self, wait_s: float = LOCK_WAIT_S):
+        """Hold the library's writer lock: at most one writer per library, across processes and hosts
+        sharing the folder (flock; on NFS the kernel maps it to a POSIX lock). Re-entrant within this
+        object; other threads using this object wait for it. After `wait_s` seconds of another
+        writer holding it, LibraryLocked names that writer's PID, host and start time."""
+        with self._thread_lock:
+            if self._lock_depth:
+                self._lock_depth += 1
+                try:
+                    yield
+                finally:
+                    self._lock_depth -= 1
+                return
+            handle = self._acquire(wait_s)
+            self._lock_depth = 1
+            try:
+                self._remove_leftovers()
+                yield
+            finally:
+                self._lock_depth = 0
+                self._release(handle)
+
+    def _acquire(self, wait_s: float):
+        path = self.root / LOCK_FILE
+        deadline = time.monotonic() + max(0.0, wait_s)
+        while True:
+            try:
+                handle = open(path, "a+")
+            except OSError as error:
+                raise LibraryError(f"{path}: cannot create the library's lock file ({error.strerror})") from None
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "unknown PID"
+                handle.close()
+                if time.monotonic() >= deadline:
+                    raise LibraryLocked(f"{self.root}: another writer holds the library lock ({holder}); waited "
+                                        f"{wait_s:g} s. Wait for it to finish, or remove {path} if that process "
+                                        f"is gone") from None
+                time.sleep(0.05)
+                continue
+            # The previous holder removes the file on release: a lock taken on the removed file is no lock.
+            try:
+                same = os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                handle.close()
+                continue
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"PID {os.getpid()} on {socket.gethostname()} since {_utc_now()} "
+                         f"({os.path.basename(sys.argv[0]) or 'python'})\n")
+            handle.flush()
+            return handle
+
+    def _release(self, handle) -> None:
         try:
-            _write_file(staging / ARRAYS_FILE, array_bytes)
-            _write_file(staging / ENTRY_FILE, meta_bytes)
-            if target.exists():
-                self._discard(target)
-            os.rename(staging, target)
+            os.unlink(self.root / LOCK_FILE)
+        except FileNotFoundError:
+            pass
         finally:
-            if staging.exists():
-                shutil.rmtree(staging, ignore_errors=True)
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            handle.close()
+
+    def _remove_leftovers(self) -> None:
+        """Staging and trash folders of writers that were killed (only a lock holder makes them)."""
+        for path in self.root.iterdir():
+            if path.is_dir() and path.name.startswith(_LEFTOVER_PREFIXES):
+                shutil.rmtree(path, ignore_errors=True)
+
+    def add(self, entry: LibraryEntry, overwrite: bool = False) -> Path:
+        """Write `entry` atomically as <root>/<entry.name> under the library's lock; an existing entry is an
+        error unless overwrite (then it is replaced in one rename: readers see the old or the new entry)."""
+        target = self.path(entry.name)
+        meta_bytes, array_bytes = encode_entry(entry)
+        with self.writing():
+            if target.exists() and not overwrite:
+                raise LibraryError(f"{target}: entry exists (pass overwrite=True to replace it)")
+            staging = trash = None
+            try:
+                staging = Path(tempfile.mkdtemp(prefix=f".tmp-{entry.name}-", dir=self.root))
+                _write_file(staging / ARRAYS_FILE, array_bytes)
+                _write_file(staging / ENTRY_FILE, meta_bytes)
+                if target.exists():
+                    trash = self._trash_path(entry.name)
+                    os.rename(target, trash)
+                os.rename(staging, target)
+            except OSError as error:
+                if trash is not None and trash.exists() and not target.exists():
+                    os.rename(trash, target)  # put the old entry back: nothing was replaced
+                    trash = None
+                raise LibraryError(f"{target}: cannot write the entry ({error.strerror or error})") from None
+            finally:
+                for leftover in (staging, trash):
+                    if leftover is not None and leftover.exists():
+                        shutil.rmtree(leftover, ignore_errors=True)
         self._cache.pop(entry.name, None)
         return target
 
-    def _discard(self, directory: Path) -> None:
-        # Rename first so the name is free at once even if the delete is interrupted.
-        trash = Path(tempfile.mkdtemp(prefix=f".trash-{directory.name}-", dir=self.root))
-        os.rename(directory, trash / directory.name)
-        shutil.rmtree(trash, ignore_errors=True)
+    def _trash_path(self, name: str) -> Path:
+        return self.root / f".trash-{name}-{os.getpid()}-{time.monotonic_ns()}"
 
     def remove(self, name: str) -> None:
         target = self.path(name)
-        if not target.is_dir():
-            raise LibraryError(f"{target}: no such library entry")
-        self._discard(target)
+        with self.writing():
+            if not target.is_dir():
+                raise LibraryError(f"{target}: no such library entry")
+            trash = self._trash_path(name)
+            try:
+                os.rename(target, trash)  # the name is free at once even if the delete is interrupted
+            except OSError as error:
+                raise LibraryError(f"{target}: cannot remove the entry ({error.strerror or error})") from None
+            shutil.rmtree(trash, ignore_errors=True)
         self._cache.pop(name, None)
 
     def get(self, name: str) -> LibraryEntry:
