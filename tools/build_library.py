@@ -11,6 +11,9 @@ run RUN_DIR              every object model of a reconstruct.py run folder becom
                          (engine/library/from_run.py)
 
 Entries go to LIB/<name>/ (engine/library/store.py); inspect with `python -m engine.library.cli list LIB`.
+`meshes --workers N` fits N meshes at once on a local Ray instance, `--ray-address auto|HOST:PORT|
+ray://HOST:PORT` on a Ray cluster (one task per mesh; this process adds every entry: README
+"Running at scale").
 """
 import argparse
 import os
@@ -48,6 +51,18 @@ def parse_args(argv):
     meshes.add_argument("--config", default=None,
                         help="JSON file with MapperConfig fields (model sizes, learning rates, loss weights); "
                              "must match the mapper that will use the library")
+    meshes.add_argument("--workers", type=int, default=1,
+                        help="meshes fitted at once on a local Ray instance (count; 1 = serially here, without Ray)")
+    meshes.add_argument("--ray-address", default=None,
+                        help="run the fits on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (see README)")
+    meshes.add_argument("--cpus-per-task", type=float, default=1.0, help="CPU slots each fit holds (count)")
+    meshes.add_argument("--gpus-per-task", type=float, default=None,
+                        help="GPU share of each fit (0.5 = two fits per card; default 0 with --backend cpu, "
+                             "0.5 with gpu)")
+    meshes.add_argument("--memory-per-task", type=float, default=None,
+                        help="memory each fit reserves on its node for scheduling (MiB; default: none)")
+    meshes.add_argument("--max-retries", type=int, default=3,
+                        help="re-runs of a fit whose worker process died (count)")
     _common(meshes)
     run = commands.add_parser("run", help="entries from the object models of a reconstruct.py run")
     run.add_argument("run_dir", help="run folder (config.json + checkpoint.npz)")
@@ -83,6 +98,7 @@ def mujoco_renderer_factory(mesh, uv, texture, colour, one_sided):
 
 
 def build_meshes(args, library, descriptor) -> int:
+    from engine.cluster import uses_ray
     from engine.config import load_config
     from engine.library.fit import FitConfig, MeshFitConfig, fit_mesh_entry, mesh_sources
 
@@ -90,6 +106,8 @@ def build_meshes(args, library, descriptor) -> int:
     config = MeshFitConfig(views=args.views, image_size=args.size,
                            fit=FitConfig(steps=args.steps, rays_per_step=args.rays, seed=args.seed, mapper=mapper))
     sources = mesh_sources(args.sources, args.category)
+    if uses_ray(args.workers, args.ray_address):
+        return build_meshes_on_ray(args, library, sources, config)
     existing = [s.name for s in sources if s.name in library and not args.overwrite]
     if existing:
         raise ValueError(f"entries {existing} exist in {library.root} (pass --overwrite to replace them)")
@@ -109,6 +127,34 @@ def build_meshes(args, library, descriptor) -> int:
     print(f"added {len(lines)} entries to {library.root}")
     print("\n".join(lines))
     return 0
+
+
+def build_meshes_on_ray(args, library, sources, config) -> int:
+    import functools
+
+    from engine.cluster import Resources
+    from engine.library.descriptor import make_descriptor
+    from engine.library.parallel_build import build_mesh_entries
+
+    gpus = args.gpus_per_task if args.gpus_per_task is not None else (0.5 if args.backend == "gpu" else 0.0)
+    resources = Resources(num_cpus=args.cpus_per_task, num_gpus=gpus, memory_mb=args.memory_per_task,
+                          max_retries=args.max_retries)
+    descriptor_factory = functools.partial(make_descriptor, args.descriptor, weights_path=args.clip_weights)
+    outcomes = build_mesh_entries(sources, config, library, descriptor_factory=descriptor_factory,
+                                  renderer_factory=mujoco_renderer_factory, overwrite=args.overwrite,
+                                  workers=args.workers, address=args.ray_address, resources=resources,
+                                  progress=not args.no_progress)
+    added = [o for o in outcomes.values() if o.ok]
+    print(f"added {len(added)} entries to {library.root}")
+    for outcome in added:
+        entry = outcome.value.entry
+        print(f"  {library.path(entry.name)}  ({entry.category}, {len(entry.points)} points) final loss "
+              f"{outcome.value.final_loss:.4f}  [{outcome.worker}, {outcome.seconds:.0f} s"
+              f"{f', {outcome.attempts} attempts' if outcome.attempts > 1 else ''}]")
+    failed = [o for o in outcomes.values() if not o.ok]
+    for outcome in failed:
+        print(f"error: {outcome.key}: {outcome.error}", file=sys.stderr)
+    return 2 if failed else 0
 
 
 def build_run(args, library, descriptor) -> int:
@@ -133,6 +179,7 @@ def build_run(args, library, descriptor) -> int:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    from engine.cluster import ClusterError
     from engine.config import ConfigError
     from engine.datasets import DatasetError
     from engine.library.descriptor import DescriptorUnavailable, make_descriptor
@@ -141,10 +188,13 @@ def main(argv=None) -> int:
     try:
         if args.command == "meshes" and (args.views < 1 or args.size < 8 or args.steps < 1):
             raise ValueError("--views and --steps must be >= 1 and --size >= 8 pixels")
+        if args.command == "meshes" and args.workers < 1:
+            raise ValueError("--workers must be >= 1")
         descriptor = make_descriptor(args.descriptor, weights_path=args.clip_weights)
         library = Library(args.out)
         return (build_meshes if args.command == "meshes" else build_run)(args, library, descriptor)
-    except (ConfigError, DatasetError, DescriptorUnavailable, LibraryError, RunLibraryError, ValueError) as error:
+    except (ClusterError, ConfigError, DatasetError, DescriptorUnavailable, LibraryError, RunLibraryError,
+            ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
 

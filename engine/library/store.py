@@ -11,8 +11,7 @@ Layout of a library root::
 An entry is written into a hidden temporary directory beside its final place and renamed into place
 in one step, so a reader never sees half an entry and a killed writer leaves only a hidden
 `.tmp-*` directory that `names()` ignores (and the next writer removes). Writers hold the library's
-lock (`Library.writing`: `fcntl.flock` on `<root>/.lock`, which exists only while held and names
-the holder's PID), so the existence check and the rename of `add` are one step: of two processes
+lock (`Library.writing`: `engine.file_lock` on `<root>/.lock`, which names the holder's PID), so the existence check and the rename of `add` are one step: of two processes
 adding one name, one adds it and the other is told it exists. Readers take no lock. `entry.json` carries the sha256 of `arrays.npz` and of
 its own canonical JSON (sorted keys, no spaces, without the checksum block); both are verified on
 every load. Floats in JSON are written with Python's shortest round-trip repr, so a loaded entry
@@ -27,15 +26,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
-import fcntl
 import hashlib
 import io
 import json
 import os
 import re
 import shutil
-import socket
-import sys
 import tempfile
 import threading
 import time
@@ -45,6 +41,7 @@ from typing import Iterable
 
 import numpy as np
 
+from engine import file_lock
 from engine.camera import Intrinsics, check_rigid
 from kernels.spec import ModelSpec
 
@@ -465,58 +462,18 @@ class Library:
                 finally:
                     self._lock_depth -= 1
                 return
-            handle = self._acquire(wait_s)
-            self._lock_depth = 1
             try:
-                self._remove_leftovers()
-                yield
-            finally:
-                self._lock_depth = 0
-                self._release(handle)
-
-    def _acquire(self, wait_s: float):
-        path = self.root / LOCK_FILE
-        deadline = time.monotonic() + max(0.0, wait_s)
-        while True:
-            try:
-                handle = open(path, "a+")
-            except OSError as error:
-                raise LibraryError(f"{path}: cannot create the library's lock file ({error.strerror})") from None
-            try:
-                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                handle.seek(0)
-                holder = handle.read().strip() or "unknown PID"
-                handle.close()
-                if time.monotonic() >= deadline:
-                    raise LibraryLocked(f"{self.root}: another writer holds the library lock ({holder}); waited "
-                                        f"{wait_s:g} s. Wait for it to finish, or remove {path} if that process "
-                                        f"is gone") from None
-                time.sleep(0.05)
-                continue
-            # The previous holder removes the file on release: a lock taken on the removed file is no lock.
-            try:
-                same = os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino
-            except FileNotFoundError:
-                same = False
-            if not same:
-                handle.close()
-                continue
-            handle.seek(0)
-            handle.truncate()
-            handle.write(f"PID {os.getpid()} on {socket.gethostname()} since {_utc_now()} "
-                         f"({os.path.basename(sys.argv[0]) or 'python'})\n")
-            handle.flush()
-            return handle
-
-    def _release(self, handle) -> None:
-        try:
-            os.unlink(self.root / LOCK_FILE)
-        except FileNotFoundError:
-            pass
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-            handle.close()
+                with file_lock.exclusive(self.root / LOCK_FILE, wait_s, f"library {self.root}"):
+                    self._lock_depth = 1
+                    try:
+                        self._remove_leftovers()
+                        yield
+                    finally:
+                        self._lock_depth = 0
+            except file_lock.LockHeld as error:
+                raise LibraryLocked(str(error)) from None
+            except file_lock.LockUnavailable as error:
+                raise LibraryError(str(error)) from None
 
     def _remove_leftovers(self) -> None:
         """Staging and trash folders of writers that were killed (only a lock holder makes them)."""
