@@ -104,6 +104,8 @@ class Outcome:
     """Times the task started (more than 1 when a worker died and Ray ran it again)."""
     worker: str | None = None
     """'host:pid' of the process that ran the last attempt."""
+    peak_rss_mb: float | None = None
+    """Peak resident memory of that process so far, MiB (a reused Ray worker: over all its tasks)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +117,22 @@ class _Failed:
     traceback: str
     seconds: float
     worker: str
+
+
+@dataclasses.dataclass(frozen=True)
+class _Done:
+    """A finished task's result as it travels to this process and to the tasks that need it."""
+
+    value: Any
+    seconds: float
+    worker: str
+    peak_rss_mb: float
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
 def _worker_name() -> str:
@@ -129,9 +147,11 @@ def _call(key: str, function: Callable, tracker, *args):
     failed = next((arg for arg in args if isinstance(arg, _Failed)), None)
     if failed is not None:
         return _Failed(key, f"needs {failed.key}, which failed: {failed.error}", failed.traceback, 0.0, _worker_name())
+    args = tuple(arg.value if isinstance(arg, _Done) else arg for arg in args)
     started = time.perf_counter()
     try:
-        return function(*args), time.perf_counter() - started, _worker_name()
+        value = function(*args)
+        return _Done(value, time.perf_counter() - started, _worker_name(), _peak_rss_mb())
     except Exception as error:  # noqa: BLE001 - a task's failure is its result; the batch goes on
         return _Failed(key, f"{type(error).__name__}: {error}", traceback.format_exc(),
                        time.perf_counter() - started, _worker_name())
@@ -141,8 +161,8 @@ def _outcome(key: str, result, attempts: int = 1) -> Outcome:
     if isinstance(result, _Failed):
         return Outcome(key, False, error=result.error, traceback=result.traceback, seconds=result.seconds,
                        attempts=attempts, worker=result.worker)
-    value, seconds, worker = result
-    return Outcome(key, True, value=value, seconds=seconds, attempts=attempts, worker=worker)
+    return Outcome(key, True, value=result.value, seconds=result.seconds, attempts=attempts, worker=result.worker,
+                   peak_rss_mb=result.peak_rss_mb)
 
 
 def _ordered(tasks: Iterable[Task]) -> list[Task]:
