@@ -40,6 +40,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import socket
 import sys
 import time
@@ -334,8 +335,9 @@ def _path(value: str, base: Path) -> Path:
 
 
 def folder_name(name: str) -> str:
-    """A table name as a folder name (as the priors benchmark names its run folders)."""
-    return name.replace(":", "").replace(",", "").replace("+", "").replace("/", "_").replace(" ", "_").strip("_")
+    """A table name as a folder name: runs of other characters than letters, digits and '._&-' become
+    one '_' ('rearranged: mesh library, auto R&R' -> 'rearranged_mesh_library_auto_R&R')."""
+    return re.sub(r"[^A-Za-z0-9._&-]+", "_", name).strip("_") or "_"
 
 
 def load_manifest(source: str | os.PathLike | dict, *, base_dir: str | os.PathLike | None = None,
