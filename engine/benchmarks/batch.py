@@ -151,7 +151,7 @@ class Pair:
     """An existing sequence folder (no generation)."""
     frames: int | None = None
     """Use only the first N frames (None: all)."""
-    batch_id: str = ""
+    batch_id: str = dataclasses.field(default_factory=lambda: uuid.uuid4().hex)
     """Identifies the batch: a retry of the same batch resumes from the run folder's checkpoint."""
     resume: bool = False
     """Also resume checkpoints of other batches (continue an interrupted batch)."""
@@ -183,7 +183,7 @@ def _record_attempt(pair: Pair) -> tuple[int, bool]:
             previous = json.loads(pair.task_file.read_text())
         except (OSError, json.JSONDecodeError):
             previous = {}
-    retry = previous.get("batch_id") == pair.batch_id and bool(pair.batch_id)
+    retry = previous.get("batch_id") == pair.batch_id
     attempt = int(previous.get("attempt", 0)) + 1 if retry else 1
     write_json(pair.task_file, {"batch_id": pair.batch_id, "attempt": attempt, "pid": os.getpid(),
                                 "host": socket.gethostname(), "started_unix": time.time(), "scene": pair.scene,

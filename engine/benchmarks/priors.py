@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -46,18 +45,10 @@ ROWS = {
 
 def ensure_scene(preset: str, data_dir: Path, *, frames: int, width: int, height: int, seed: int, log) -> Path:
     """Scene folder with seq0, seq1 and seq2_rearranged, generated unless present."""
-    folder = Path(data_dir) / f"{preset}_{width}x{height}_{frames}f_seed{seed}_2seq_rearranged"
-    if (folder / "seq2_rearranged" / "scene.json").is_file():
-        log(f"reusing {folder}")
-        return folder
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from scenes.generator import generate_scene
+    from engine.benchmarks.batch import Generation, ensure_generated
 
-    log(f"generating {preset}: 2 trajectories + rearranged, {frames} frames at {width}x{height} -> {folder}")
-    generate_scene(preset, folder, frames=frames, seed=seed, width=width, height=height, sequences=2,
-                   rearranged=True, progress=False)
-    return folder
+    return ensure_generated(Generation(preset, Path(data_dir), frames, seed, width, height, sequences=2,
+                                       rearranged=True), log=log)
 
 
 def _tool(*arguments: str, log) -> None:
@@ -66,6 +57,11 @@ def _tool(*arguments: str, log) -> None:
     completed = subprocess.run(command, capture_output=True, text=True)
     if completed.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} failed:\n{completed.stdout}\n{completed.stderr}")
+
+
+def row_scores(run_dir: Path, sequence_dir: Path, *, library_dir: Path, add_s_m: float) -> dict:
+    """The batch runner's extra row values of a run with a library (engine.benchmarks.batch.Pair.extra_scores)."""
+    return rr_scores(run_dir, library_dir, sequence_dir, add_s_m)
 
 
 def rr_scores(run_dir: Path, library_dir: Path, sequence_dir: Path, add_s_m: float) -> dict:
@@ -112,6 +108,8 @@ def markdown_table(result: dict) -> str:
         for name, row in rows.items():
             cells = [format_cell(key, row) for key, _ in cols + extra]
             lines.append(f"| {scene} | {name} | " + " | ".join(cells) + " |")
+    failed = [(scene, name, error) for scene, rows in result.get("failed", {}).items() for name, error in rows.items()]
+    lines += [""] * bool(failed) + [f"Failed: {scene} / {name}: {error}" for scene, name, error in failed]
     s = result["settings"]
     lines += ["", f"Object means, surface protocol; seen = GT and reconstruction culled with the run's frames. "
                   f"{s['frames']} frames at {s['width']}x{s['height']}, mapper preset {s['preset']}, backend "
@@ -146,15 +144,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu", help="Taichi/Warp backend (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="seed of scenes, libraries and runs (default 0)")
     parser.add_argument("--density", type=float, default=10.0, help="evaluation samples per cm^2 (default 10)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="runs (and mesh-library fits) at once on a local Ray instance (count; 1 = serially, "
+                             "without Ray)")
+    parser.add_argument("--ray-address", default=None,
+                        help="run on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (README 'Running at scale')")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    import functools
+
     from engine.atomic_io import write_json, write_text
-    from engine.benchmarks.quality import mapper_config, summary_row
+    from engine.benchmarks.batch import Pair, folder_name, run_pairs
+    from engine.benchmarks.quality import mapper_config
     from engine.evaluation.config import EvaluationConfig
-    from engine.evaluation.report import write_outputs
-    from engine.evaluation.run import evaluate_run
     from engine.run import reconstruct
 
     args = build_parser().parse_args(argv)
@@ -163,6 +167,10 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         print(f"error: unknown rows {unknown} (valid: {list(ROWS)})", file=sys.stderr)
         return 2
+    if args.workers < 1:
+        print("error: --workers must be >= 1", file=sys.stderr)
+        return 2
+    parallel = ["--workers", str(args.workers)] + (["--ray-address", args.ray_address] if args.ray_address else [])
     log = lambda message: print(message, file=sys.stderr)
     base = mapper_config(args.preset, None, args.backend, args.seed)
     evaluation = EvaluationConfig(object_density_per_m2=args.density * 1e4, backend=args.backend,
@@ -186,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             _tool("meshes", str(folder / "seq0"), "--out", str(libraries["mesh"]), "--views", str(args.library_views),
                   "--size", str(args.library_size), "--steps", str(args.library_steps), "--rays",
                   str(args.library_rays), "--seed", str(args.seed), "--config", str(lr_config),
-                  "--backend", args.backend, log=log)
+                  "--backend", args.backend, *parallel, log=log)
         mesh_library_s = time.perf_counter() - started
         started = time.perf_counter()
         if "video" in needed and not libraries["video"].is_dir():
@@ -196,29 +204,40 @@ def main(argv: list[str] | None = None) -> int:
         video_library_s = time.perf_counter() - started
         result["scenes"][scene], result["runs"][scene] = {}, {"mesh_library_s": mesh_library_s,
                                                               "video_library_s": video_library_s}
+        pairs = []
         for name in rows:
             library, overrides, sequence_key = ROWS[name]
             config = mapper_config(args.preset, None, args.backend, args.seed)
+            extra = None
             if library is not None:
                 config.priors.library = str(libraries[library].resolve())
                 for key, value in overrides.items():
                     setattr(config.priors, key, value)
-            run_dir = args.out / scene / name.replace(":", "").replace(",", "").replace(" ", "_")
-            log(f"{scene}: {name} -> {run_dir}")
-            run = reconstruct(sequences[sequence_key], run_dir, config=config, progress=False, log=log)
-            metrics = evaluate_run(run_dir, sequences[sequence_key], evaluation)
-            write_outputs(metrics, run_dir / "eval")
-            row = summary_row(metrics, run.timings, evaluation.thresholds_m)
-            if library is not None:
-                scores = rr_scores(run_dir, libraries[library], sequences[sequence_key], args.add_s_cm / 100.0)
-                row.update({k: v for k, v in scores.items() if k != "pose_errors"})
-                result["runs"][scene][name] = {"run": str(run_dir), "pose_errors": scores["pose_errors"],
-                                               "priors_ms_per_frame": run.timings["mean"].get("priors_ms")}
-            result["scenes"][scene][name] = row
+                extra = functools.partial(row_scores, library_dir=libraries[library], add_s_m=args.add_s_cm / 100.0)
+            pairs.append(Pair(scene, name, "ours", config, args.out / scene / folder_name(name), evaluation,
+                              dataset=sequences[sequence_key], extra_scores=extra))
+
+        def finished(pair, outcome, scene=scene):
+            if outcome.ok:
+                row = dict(outcome.value["row"])
+                pose_errors = row.pop("pose_errors", None)
+                result["scenes"][scene][pair.method] = row
+                if pose_errors is not None:
+                    result["runs"][scene][pair.method] = {
+                        "run": outcome.value["run"], "pose_errors": pose_errors,
+                        "priors_ms_per_frame": outcome.value["timings_mean_ms"].get("priors_ms")}
+            else:
+                result.setdefault("failed", {}).setdefault(scene, {})[pair.method] = outcome.error
+                log(f"error: {pair.key}: {outcome.error} (log: {pair.log_file})")
             write_json(args.out / "priors.json", result)
+
+        run_pairs(pairs, {}, workers=args.workers, address=args.ray_address, progress=sys.stderr.isatty(),
+                  on_row=finished, log=log)
+        result["scenes"][scene] = {name: result["scenes"][scene][name] for name in rows
+                                   if name in result["scenes"][scene]}  # the table in the rows' order
     table = markdown_table(result)
     write_json(args.out / "priors.json", result)
     write_text(args.out / "priors.md", table)
     print(table)
     log(f"wrote {args.out / 'priors.json'} and {args.out / 'priors.md'}")
-    return 0
+    return 2 if any(result.get("failed", {}).values()) else 0

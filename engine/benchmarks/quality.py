@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 METHODS = ("ours", "tsdf")
@@ -28,25 +27,17 @@ PARTS = ("seen", "whole")
 
 
 def scene_folder(data_dir: Path, preset: str, width: int, height: int, frames: int, seed: int) -> Path:
-    return Path(data_dir) / f"{preset}_{width}x{height}_{frames}f_seed{seed}"
+    from engine.benchmarks.batch import Generation
+
+    return Generation(preset, Path(data_dir), frames, seed, width, height).folder
 
 
 def ensure_scene(preset: str, data_dir: str | Path, *, frames: int, width: int, height: int, seed: int,
                  log=print) -> Path:
     """The sequence folder of `preset` at these settings, generated unless already present."""
-    folder = scene_folder(Path(data_dir), preset, width, height, frames, seed)
-    sequence = folder / "seq0"
-    if (sequence / "scene.json").is_file():
-        log(f"reusing {sequence}")
-        return sequence
-    import os
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from scenes.generator import generate_scene
+    from engine.benchmarks.batch import Generation, ensure_generated
 
-    log(f"generating {preset}: {frames} frames at {width}x{height}, seed {seed} -> {folder}")
-    generate_scene(preset, folder, frames=frames, seed=seed, width=width, height=height, progress=False)
-    return sequence
+    return ensure_generated(Generation(preset, Path(data_dir), frames, seed, width, height), log=log) / "seq0"
 
 
 def mapper_config(preset: str, config_path: str | None, backend: str, seed: int):
@@ -111,6 +102,10 @@ def markdown_table(result: dict) -> str:
         for method, row in methods.items():
             cells = [format_cell(key, row) for key, _ in cols]
             lines.append(f"| {scene} | {method} | " + " | ".join(cells) + " |")
+    failed = [(scene, method, error) for scene, methods in result.get("failed", {}).items()
+              for method, error in methods.items()]
+    lines += [f"| {scene} | {method} | " + " | ".join("—" for _ in cols) + " |" for scene, method, _ in failed]
+    lines += [""] * bool(failed) + [f"Failed: {scene} / {method}: {error}" for scene, method, error in failed]
     settings = result["settings"]
     lines += ["", f"Object-level means, surface protocol (seen: GT and reconstruction culled with the input "
                   f"frames, tau {100 * result['evaluation']['tau_object_m']:g} cm). {settings['frames']} frames at "
@@ -145,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="evaluation samples per cm^2 on object meshes (default %(default)g)")
     parser.add_argument("--frame-stride", type=int, default=1,
                         help="seen-part culling with every n-th frame, frames (default %(default)d)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="runs at once on a local Ray instance (count; 1 = serially here, without Ray)")
+    parser.add_argument("--ray-address", default=None,
+                        help="run on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (README 'Running at scale')")
     parser.add_argument("--ablation-growth", action="store_true",
                         help="run the grid-interpolation ablation instead (see its --help)")
     return parser
@@ -158,22 +157,18 @@ def main(argv: list[str] | None = None) -> int:
         argv.remove("--ablation-growth")
         return ablation_main(argv)
     from engine.atomic_io import write_json, write_text
+    from engine.benchmarks.batch import Generation, Pair, run_pairs
+    from engine.cluster import ClusterError
     from engine.config import ConfigError
-    from engine.datasets import DatasetError
     from engine.evaluation.config import EvaluationConfig
-    from engine.evaluation.metrics import EvaluationError
-    from engine.evaluation.report import write_outputs
-    from engine.evaluation.run import evaluate_run
-    from engine.run import RunError, reconstruct
-    from kernels.warp.runtime import BackendUnavailable
 
     args = build_parser().parse_args(argv)
     scenes = [name.strip() for name in args.scenes.split(",") if name.strip()]
     methods = [name.strip() for name in args.methods.split(",") if name.strip()]
     unknown = sorted(set(methods) - set(METHODS))
-    if not scenes or unknown or not methods:
-        print(f"error: --scenes must name presets and --methods a subset of {METHODS} (got {args.methods!r})",
-              file=sys.stderr)
+    if not scenes or unknown or not methods or args.workers < 1:
+        print(f"error: --scenes must name presets, --methods a subset of {METHODS} (got {args.methods!r}) and "
+              f"--workers be >= 1", file=sys.stderr)
         return 2
     log = lambda message: print(message, file=sys.stderr)
     try:
@@ -186,31 +181,30 @@ def main(argv: list[str] | None = None) -> int:
                   "evaluation": {"thresholds_m": list(evaluation.thresholds_m), "protocol": "surface",
                                  "object_density_per_m2": evaluation.object_density_per_m2,
                                  "tau_object_m": evaluation.tau_object_m, "frame_stride": evaluation.frame_stride},
-                  "scenes": {}, "runs": {}}
-        for scene in scenes:
-            sequence = ensure_scene(scene, args.data, frames=args.frames, width=args.width, height=args.height,
-                                    seed=args.seed, log=log)
-            result["scenes"][scene], result["runs"][scene] = {}, {}
-            for method in methods:
-                run_dir = args.out / scene / method
-                log(f"{scene}: reconstructing with {method} -> {run_dir}")
-                started = time.perf_counter()
-                run = reconstruct(sequence, run_dir, config=config, method=method, frames=args.frames,
-                                  progress=False, log=log)
-                run_s = time.perf_counter() - started
-                log(f"{scene}: evaluating {method}")
-                metrics = evaluate_run(run_dir, sequence, evaluation)
-                write_outputs(metrics, run_dir / "eval")
-                result["scenes"][scene][method] = summary_row(metrics, run.timings, evaluation.thresholds_m)
-                result["runs"][scene][method] = {"run": str(run_dir), "metrics": str(run_dir / "eval" / "metrics.json"),
-                                                 "run_s": run_s, "evaluation_s": metrics["evaluation_time_s"],
-                                                 "timings_mean_ms": run.timings["mean"]}
-    except (ConfigError, DatasetError, RunError, EvaluationError, BackendUnavailable, ValueError) as error:
+                  "scenes": {}, "runs": {}, "failed": {}}
+        generations = {scene: Generation(scene, args.data, args.frames, args.seed, args.width, args.height)
+                       for scene in scenes}
+        pairs = [Pair(scene, method, method, config, args.out / scene / method, evaluation, frames=args.frames)
+                 for scene in scenes for method in methods]
+        outcomes = run_pairs(pairs, generations, workers=args.workers, address=args.ray_address, log=log,
+                             progress=sys.stderr.isatty())
+    except (ClusterError, ConfigError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    for pair in pairs:
+        outcome = outcomes[pair.key]
+        for part in ("scenes", "runs", "failed"):
+            result[part].setdefault(pair.scene, {})
+        if outcome.ok:
+            result["scenes"][pair.scene][pair.method] = outcome.value["row"]
+            result["runs"][pair.scene][pair.method] = {key: outcome.value[key] for key in (
+                "run", "metrics", "run_s", "evaluation_s", "timings_mean_ms")}
+        else:
+            result["failed"][pair.scene][pair.method] = outcome.error
+            log(f"error: {pair.key}: {outcome.error} (log: {pair.log_file})")
     table = markdown_table(result)
     write_json(args.out / "quality.json", result)
     write_text(args.out / "quality.md", table)
     print(table)
     log(f"wrote {args.out / 'quality.json'} and {args.out / 'quality.md'}")
-    return 0
+    return 2 if any(result["failed"].values()) else 0
