@@ -22,5 +22,9 @@ setup(
         "tqdm>=4.66",
         "matplotlib>=3.8,<4",
     ],
-    extras_require={"test": ["pytest>=8,<10"]},
+    extras_require={
+        "test": ["pytest>=8,<10"],
+        # Batch work on Ray (tools/run_batch.py, --workers/--ray-address); ray:// addresses need ray[client].
+        "batch": ["ray>=2.9,<3"],
+    },
 )

@@ -191,6 +191,14 @@ def _ordered(tasks: Iterable[Task]) -> list[Task]:
     return order
 
 
+def add_arguments(parser, what: str = "tasks") -> None:
+    """The --workers / --ray-address flags of every command that can run on Ray."""
+    parser.add_argument("--workers", type=int, default=1,
+                        help=f"{what} at once on a local Ray instance (count; 1 = serially here, without Ray)")
+    parser.add_argument("--ray-address", default=None,
+                        help="run on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (README 'Running at scale')")
+
+
 def uses_ray(workers: int, address: str | None) -> bool:
     return address is not None or workers > 1
 

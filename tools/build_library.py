@@ -51,10 +51,9 @@ def parse_args(argv):
     meshes.add_argument("--config", default=None,
                         help="JSON file with MapperConfig fields (model sizes, learning rates, loss weights); "
                              "must match the mapper that will use the library")
-    meshes.add_argument("--workers", type=int, default=1,
-                        help="meshes fitted at once on a local Ray instance (count; 1 = serially here, without Ray)")
-    meshes.add_argument("--ray-address", default=None,
-                        help="run the fits on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (see README)")
+    from engine.cluster import add_arguments
+
+    add_arguments(meshes, "meshes fitted")
     meshes.add_argument("--cpus-per-task", type=float, default=1.0, help="CPU slots each fit holds (count)")
     meshes.add_argument("--gpus-per-task", type=float, default=None,
                         help="GPU share of each fit (0.5 = two fits per card; default 0 with --backend cpu, "

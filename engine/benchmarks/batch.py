@@ -36,6 +36,7 @@ failed row with its error, and the other tasks still run. `resume=True` (`tools/
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
@@ -49,7 +50,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from engine.benchmarks.quality import columns, format_cell, summary_row
-from engine.cluster import After, Outcome, Resources, Task, run_tasks
+from engine.cluster import After, ClusterError, Outcome, Resources, Task, add_arguments, run_tasks
 
 METHOD_KINDS = ("ours", "tsdf")
 GENERATION_LOCK_WAIT_S = 6 * 3600.0
@@ -597,17 +598,10 @@ def run_manifest(manifest: Manifest, *, workers: int = 1, address: str | None = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    from engine.cluster import ClusterError
-
     parser = argparse.ArgumentParser(prog="tools/run_batch.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("manifest", help="batch manifest, JSON (format above)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="tasks at once on a local Ray instance (count; 1 = serially here, without Ray)")
-    parser.add_argument("--ray-address", default=None,
-                        help="run on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (README 'Running at scale')")
+    add_arguments(parser, "tasks")
     parser.add_argument("--resume", action="store_true",
                         help="continue the runs of an interrupted batch from their checkpoints")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

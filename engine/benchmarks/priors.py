@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from engine.cluster import add_arguments
+
 ROOT = Path(__file__).resolve().parents[2]
 
 ROWS = {
@@ -144,11 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu", help="Taichi/Warp backend (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="seed of scenes, libraries and runs (default 0)")
     parser.add_argument("--density", type=float, default=10.0, help="evaluation samples per cm^2 (default 10)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="runs (and mesh-library fits) at once on a local Ray instance (count; 1 = serially, "
-                             "without Ray)")
-    parser.add_argument("--ray-address", default=None,
-                        help="run on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (README 'Running at scale')")
+    add_arguments(parser, "runs (and mesh-library fits)")
     return parser
 
 

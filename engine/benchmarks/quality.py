@@ -22,6 +22,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from engine.cluster import add_arguments
+
 METHODS = ("ours", "tsdf")
 PARTS = ("seen", "whole")
 
@@ -140,10 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="evaluation samples per cm^2 on object meshes (default %(default)g)")
     parser.add_argument("--frame-stride", type=int, default=1,
                         help="seen-part culling with every n-th frame, frames (default %(default)d)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="runs at once on a local Ray instance (count; 1 = serially here, without Ray)")
-    parser.add_argument("--ray-address", default=None,
-                        help="run on a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (README 'Running at scale')")
+    add_arguments(parser, "runs")
     parser.add_argument("--ablation-growth", action="store_true",
                         help="run the grid-interpolation ablation instead (see its --help)")
     return parser

@@ -128,6 +128,28 @@ def test_serial_tasks_run_after_their_dependencies_and_failures_travel():
         cluster.run_tasks([cluster.Task("x", _double, (cluster.After("z"),))], progress=False)
 
 
+def test_serial_runs_need_no_ray():
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    script = ("import sys; sys.modules['ray'] = None\n"  # any `import ray` now fails
+              "from engine import cluster\n"
+              "from engine.benchmarks import batch, quality\n"
+              "from engine.library import parallel_build\n"
+              "from tests.engine.test_batch import _double\n"
+              "outcomes = cluster.run_tasks([cluster.Task('a', _double, (2,))], progress=False)\n"
+              "assert outcomes['a'].value == 4\n"
+              "try:\n"
+              "    cluster.run_tasks([cluster.Task('a', _double, (2,))], workers=2, progress=False)\n"
+              "except cluster.ClusterError as error:\n"
+              "    print(error)\n")
+    done = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=str(root)))
+    assert done.returncode == 0, done.stderr
+    assert "need Ray: pip install 'priormap[batch]'" in done.stdout
+
+
 def test_a_scene_is_generated_once_even_when_asked_concurrently(tmp_path, monkeypatch):
     import scenes.generator
 
