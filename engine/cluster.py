@@ -16,12 +16,12 @@ task is a result, never retried: it is reported with its message and the other t
 task whose dependency failed fails with that error, without running.
 
 Progress: a bar with done / running / failed counts. In Ray a small actor (0 CPUs) hears each
-task's start (its key, PID, host and attempt), which gives the running count and each outcome's
-attempts; `task_workers()` reads it from another thread of the driver (tests kill workers with it).
+task's start (its key, PID and host), which gives the running count and each outcome's attempts.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import socket
 import time
@@ -29,8 +29,6 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-TRACKER_PREFIX = "priormap-tasks-"
-"""Name prefix of the Ray actor that records task starts (one per `run_tasks` call)."""
 LOCAL_OBJECT_STORE_BYTES = 512 * 1024 ** 2
 """Object store of an automatically started local Ray instance: results are small (rows, entries)."""
 
@@ -51,6 +49,10 @@ class Resources:
     """Memory reserved for scheduling, MiB (None: no reservation)."""
     max_retries: int = 3
     """Re-runs after the worker process died (killed, out of memory, node lost); exceptions are not retried."""
+    tasks_per_worker: int = 0
+    """Tasks one worker process runs before Ray replaces it (Ray's max_calls; 0 = no limit). A reused
+    worker keeps Taichi's loaded kernels (tens of seconds saved per task) but also what the runs
+    before left allocated."""
 
     def __post_init__(self):
         if not self.num_cpus >= 0 or not self.num_gpus >= 0 or (self.num_cpus == 0 and self.num_gpus == 0):
@@ -62,10 +64,14 @@ class Resources:
             raise ValueError(f"memory_mb must be positive MiB, got {self.memory_mb}")
         if self.max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+        if self.tasks_per_worker < 0:
+            raise ValueError(f"tasks_per_worker must be >= 0 (0 = no limit), got {self.tasks_per_worker}")
 
     def ray_options(self) -> dict:
         options = {"num_cpus": self.num_cpus, "num_gpus": self.num_gpus, "max_retries": self.max_retries,
                    "retry_exceptions": False}
+        if self.tasks_per_worker:
+            options["max_calls"] = self.tasks_per_worker
         if self.memory_mb is not None:
             options["memory"] = int(self.memory_mb * 1024 ** 2)
         return options
@@ -248,8 +254,9 @@ def worker_environment() -> dict[str, str]:
     return env
 
 
-def connect(workers: int, address: str | None, log: Callable[[str], None] = print):
-    """Initialise Ray once (module doc); an already initialised Ray (e.g. a test's) is used as it is."""
+def connect(workers: int, address: str | None, log: Callable[[str], None] = print, cpus_per_task: float = 1.0):
+    """Initialise Ray once (module doc): a local instance gets `workers` x `cpus_per_task` CPU slots, so
+    that `workers` tasks run at once; an already initialised Ray (e.g. a test's) is used as it is."""
     try:
         import ray
     except ImportError:
@@ -259,8 +266,9 @@ def connect(workers: int, address: str | None, log: Callable[[str], None] = prin
         return ray
     try:
         if address is None:
-            log(f"starting a local Ray instance with {workers} CPU slots")
-            start_local(workers)
+            slots = max(1, math.ceil(workers * cpus_per_task))
+            log(f"starting a local Ray instance with {slots} CPU slots")
+            start_local(slots)
         else:
             log(f"connecting to the Ray cluster at {address}")
             ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": worker_environment()})
@@ -297,18 +305,6 @@ def _tracker_class(ray):
     return TaskTracker
 
 
-def task_workers() -> dict[str, dict]:
-    """{task key: {"attempts", "host", "pid", "since"}} of the tasks started so far by the `run_tasks`
-    calls now running against this driver's Ray (empty without Ray)."""
-    import ray
-
-    records = {}
-    for name in ray.util.list_named_actors():
-        if name.startswith(TRACKER_PREFIX):
-            records.update(ray.get(ray.get_actor(name).snapshot.remote()))
-    return records
-
-
 def _check_resources(ray, tasks: list[Task], address: str | None, log) -> None:
     """A task asking for more than the cluster has would wait forever: an error on a local instance,
     a warning on a cluster (an autoscaler may still add the nodes)."""
@@ -324,10 +320,9 @@ def _check_resources(ray, tasks: list[Task], address: str | None, log) -> None:
 
 
 def _run_ray(tasks: list[Task], workers: int, address: str | None, bar: "_Progress", on_outcome, log):
-    ray = connect(workers, address, log)
+    ray = connect(workers, address, log, cpus_per_task=max(task.resources.num_cpus for task in tasks))
     _check_resources(ray, tasks, address, log)
-    name = f"{TRACKER_PREFIX}{os.getpid()}-{time.monotonic_ns()}"
-    tracker = _tracker_class(ray).options(name=name).remote()
+    tracker = _tracker_class(ray).remote()
     call = ray.remote(_call)
     refs, keys = {}, {}
     for task in tasks:

@@ -15,7 +15,7 @@ to every node that runs tasks: a shared filesystem):
        {"name": "ours + library", "method": "ours", "library": "libraries/smoke", "priors": {"mode": "gt"}}],
      "settings": {"preset": "fast", "config": {...} or "overrides.json", "backend": "cpu", "seed": 0,
                   "checkpoint_every": 10, "density": 10, "frame_stride": 1},
-     "resources": {"num_cpus": 1, "num_gpus": 0, "memory_mb": 3000, "max_retries": 3}}
+     "resources": {"num_cpus": 1, "num_gpus": 0, "memory_mb": 3000, "max_retries": 3, "tasks_per_worker": 0}}
 
 Scenes: exactly one of `preset` (a generator preset), `spec` (a scene spec file) or `dataset` (an
 existing sequence folder, any layout). Generated scenes take `seeds` (one scene per seed, named
@@ -26,8 +26,10 @@ folder is waited for), and reused when it is complete. Methods: `method` ours or
 name), and for ours a `library` (object priors), `priors` (fields of the priors config) and `config`
 (MapperConfig overrides over the settings' ones); `scenes` restricts a method to the named scenes.
 Settings: mapper preset, overrides, backend, mapping seed (default: each scene's seed), checkpoint
-interval in frames, evaluation density (samples per cm^2) and culling frame stride. Unknown keys and
-wrong types are refused up front with the field named.
+interval in frames, evaluation density (samples per cm^2) and culling frame stride. Resources, per
+pair task (`engine.cluster.Resources`): CPU slots, GPU share (default 0.5 with backend gpu), memory
+reserved for scheduling (MiB), re-runs after a worker died, tasks per worker process (0 = no
+limit). Unknown keys and wrong types are refused up front with the field named.
 
 A task whose worker dies is run again (`max_retries`) and resumes from the checkpoint its run folder
 holds (same config, written by this batch); a task that raises (bad data, a refused config) is a
@@ -293,7 +295,7 @@ _SCENE = {"name", "preset", "spec", "dataset", "seeds", "frames", "width", "heig
           "noise", "sequence"}
 _METHOD = {"name", "method", "library", "priors", "config", "scenes"}
 _SETTINGS = {"preset", "config", "backend", "seed", "checkpoint_every", "density", "frame_stride"}
-_RESOURCES = {"num_cpus", "num_gpus", "memory_mb", "max_retries"}
+_RESOURCES = {"num_cpus", "num_gpus", "memory_mb", "max_retries", "tasks_per_worker"}
 
 
 class _Fields:
@@ -397,7 +399,8 @@ def load_manifest(source: str | os.PathLike | dict, *, base_dir: str | os.PathLi
             num_cpus=float(resources_fields.get("num_cpus", number, default=1.0)),
             num_gpus=float(resources_fields.get("num_gpus", number, default=0.5 if backend == "gpu" else 0.0)),
             memory_mb=resources_fields.get("memory_mb", number, default=None),
-            max_retries=resources_fields.get("max_retries", int, default=3))
+            max_retries=resources_fields.get("max_retries", int, default=3),
+            tasks_per_worker=resources_fields.get("tasks_per_worker", int, default=0))
     except ValueError as error:
         raise ManifestError(f"{resources_fields.where}: {error}") from None
 
