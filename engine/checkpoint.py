@@ -62,3 +62,16 @@ def load(path: str | os.PathLike) -> tuple[dict, dict]:
     if header.get("version") != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format {header.get('version')}, expected {FORMAT_VERSION}")
     return unflatten(flat), header
+
+
+def read_header(path: str | os.PathLike) -> dict:
+    """The JSON header of a checkpoint, without reading its arrays (an .npz reads members on demand)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            raw = data[_HEADER].tobytes() if _HEADER in data.files else None
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({error})") from error
+    if raw is None:
+        raise CheckpointError(f"{path}: not a priormap checkpoint (no header)")
+    return json.loads(raw.decode())

@@ -36,6 +36,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_args(argv):
+    from engine.cluster import add_arguments
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
     meshes = commands.add_parser("meshes", help="entries fitted to renders of meshes")
@@ -51,8 +53,6 @@ def parse_args(argv):
     meshes.add_argument("--config", default=None,
                         help="JSON file with MapperConfig fields (model sizes, learning rates, loss weights); "
                              "must match the mapper that will use the library")
-    from engine.cluster import add_arguments
-
     add_arguments(meshes, "meshes fitted")
     meshes.add_argument("--cpus-per-task", type=float, default=1.0, help="CPU slots each fit holds (count)")
     meshes.add_argument("--gpus-per-task", type=float, default=None,

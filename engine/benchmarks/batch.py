@@ -51,7 +51,13 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from engine import file_lock
+from engine.atomic_io import write_json, write_text
 from engine.benchmarks.quality import columns, format_cell, summary_row
+from engine.checkpoint import CheckpointError, read_header
+from engine.config import ConfigError, load_config
+from engine.evaluation.config import EvaluationConfig
+from engine.library.store import Library, LibraryError
 from engine.cluster import After, ClusterError, Outcome, Resources, Task, add_arguments, run_tasks
 
 METHOD_KINDS = ("ours", "tsdf")
@@ -103,8 +109,6 @@ class Generation:
 def ensure_generated(generation: Generation, log: Callable[[str], None] = print) -> Path:
     """The scene folder of `generation`, generated unless every sequence of it is complete; one
     generator at a time per folder (a file lock beside it)."""
-    from engine import file_lock
-
     folder = generation.folder
     complete = lambda: all((folder / name / "scene.json").is_file() for name in generation.sequence_names)  # noqa: E731
     if complete():
@@ -178,8 +182,6 @@ class Pair:
 
 def _record_attempt(pair: Pair) -> tuple[int, bool]:
     """Write the task file for this attempt; (attempt number, whether an attempt of this batch ran before)."""
-    from engine.atomic_io import write_json
-
     previous = {}
     if pair.task_file.is_file():
         try:
@@ -194,21 +196,21 @@ def _record_attempt(pair: Pair) -> tuple[int, bool]:
     return attempt, retry
 
 
-def _checkpointed_frames(run_dir: Path) -> int:
-    """Frames a run folder's checkpoint holds (losses.jsonl is written with every checkpoint)."""
+def _checkpointed_frames(run_dir: Path) -> int | None:
+    """Frames the run folder's checkpoint holds (None when it cannot be read: the resume then decides)."""
     try:
-        return sum(1 for line in (run_dir / "losses.jsonl").read_text().splitlines() if line.strip())
-    except OSError:
-        return 0
+        return int(read_header(run_dir / "checkpoint.npz")["mapper"]["frames_seen"])
+    except (CheckpointError, KeyError, TypeError, ValueError):
+        return None
 
 
 def run_pair(pair: Pair, scene_folder: str | None = None) -> dict:
     """Reconstruct (resuming a checkpoint of this batch, or of any with `pair.resume`), evaluate, and
     return the table row with where and how it ran."""
+    # Here, not at the top: they load Taichi and Warp, which a Ray batch's driver never needs.
     from engine.evaluation.report import write_outputs
     from engine.evaluation.run import evaluate_run
     from engine.run import RunError, reconstruct
-
     sequence = Path(pair.dataset) if pair.dataset is not None else Path(scene_folder) / pair.sequence
     pair.run_dir.parent.mkdir(parents=True, exist_ok=True)
     attempt, retry = _record_attempt(pair)
@@ -349,9 +351,6 @@ def load_manifest(source: str | os.PathLike | dict, *, base_dir: str | os.PathLi
 
     Relative paths are taken from the manifest file's folder (`base_dir`, default the current
     folder, for a dict)."""
-    from engine.config import ConfigError, load_config
-    from engine.evaluation.config import EvaluationConfig
-
     if isinstance(source, dict):
         where, data = "manifest", source
         base = Path(base_dir or os.getcwd()).resolve()
@@ -474,8 +473,6 @@ def load_manifest(source: str | os.PathLike | dict, *, base_dir: str | os.PathLi
         if kind == "tsdf" and (library or priors):
             raise ManifestError(f"{fields.where}: library and priors apply to method ours, not tsdf")
         if library is not None:
-            from engine.library.store import Library, LibraryError
-
             library_path = _path(library, base)
             try:
                 if not Library(library_path, create=False).names():
@@ -587,8 +584,6 @@ def markdown(summary: dict) -> str:
 def run_manifest(manifest: Manifest, *, workers: int = 1, address: str | None = None, progress: bool = True,
                  log: Callable[[str], None] = print) -> dict:
     """Run every pair of the manifest, write <out>/batch.json and <out>/batch.md; returns the summary."""
-    from engine.atomic_io import write_json, write_text
-
     outcomes = run_pairs(manifest.pairs, manifest.generations, workers=workers, address=address,
                          resources=manifest.resources, progress=progress, log=log)
     summary = summarise(manifest.pairs, outcomes)
