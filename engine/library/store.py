@@ -11,8 +11,10 @@ Layout of a library root::
 An entry is written into a hidden temporary directory beside its final place and renamed into place
 in one step, so a reader never sees half an entry and a killed writer leaves only a hidden
 `.tmp-*` directory that `names()` ignores (and the next writer removes). Writers hold the library's
-lock (`Library.writing`: `engine.file_lock` on `<root>/.lock`, which names the holder's PID), so the existence check and the rename of `add` are one step: of two processes
-adding one name, one adds it and the other is told it exists. Readers take no lock. `entry.json` carries the sha256 of `arrays.npz` and of
+lock (`Library.writing`: `engine.file_lock` on `<root>/.lock`, which names the holder's PID), so
+the existence check and the rename of `add` are one step: of two processes adding one name, one
+adds it and the other is told it exists. Readers take no lock. `entry.json` carries the sha256 of
+`arrays.npz` and of
 its own canonical JSON (sorted keys, no spaces, without the checksum block); both are verified on
 every load. Floats in JSON are written with Python's shortest round-trip repr, so a loaded entry
 is bit-identical to the saved one.
