@@ -14,9 +14,8 @@ in one step, so a reader never sees half an entry and a killed writer leaves onl
 lock (`Library.writing`: `engine.file_lock` on `<root>/.lock`, which names the holder's PID), so
 the existence check and the rename of `add` are one step: of two processes adding one name, one
 adds it and the other is told it exists. Readers take no lock. `entry.json` carries the sha256 of
-`arrays.npz` and of
-its own canonical JSON (sorted keys, no spaces, without the checksum block); both are verified on
-every load. Floats in JSON are written with Python's shortest round-trip repr, so a loaded entry
+`arrays.npz` and of its own canonical JSON (sorted keys, no spaces, without the checksum block);
+both are verified on every load. Floats in JSON are written with Python's shortest round-trip repr, so a loaded entry
 is bit-identical to the saved one.
 
 Object frame: every geometric array of an entry is in the entry's own object frame (whatever frame
