@@ -22,8 +22,13 @@ setup(
         "tqdm>=4.66",
         "matplotlib>=3.8,<4",
     ],
-    # viewer: rerun's SDK, viewer and .rrd reader (the API moves between minor versions: pinned to one)
-    extras_require={"test": ["pytest>=8,<10"], "viewer": ["rerun-sdk>=0.46,<0.47"]},
+    extras_require={
+        "test": ["pytest>=8,<10"],
+        # rerun's SDK, viewer and .rrd reader (the API moves between minor versions: pinned to one)
+        "viewer": ["rerun-sdk>=0.46,<0.47"],
+        # Batch work on Ray (tools/run_batch.py, --workers/--ray-address); ray:// addresses need ray[client].
+        "batch": ["ray>=2.9,<3"],
+    },
     # the same commands as tools/*.py (thin wrappers over these mains)
     entry_points={"console_scripts": [
         "priormap-generate = scenes.cli:main",
@@ -31,5 +36,6 @@ setup(
         "priormap-evaluate = engine.cli.evaluate:main",
         "priormap-build-library = engine.cli.build_library:main",
         "priormap-benchmark = engine.cli.benchmark:main",
+        "priormap-run-batch = engine.benchmarks.batch:main",
     ]},
 )

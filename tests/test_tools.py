@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 TOOLS = {"generate_scene": "priormap-generate", "reconstruct": "priormap-reconstruct",
          "evaluate": "priormap-evaluate", "build_library": "priormap-build-library",
-         "benchmark": "priormap-benchmark"}
+         "benchmark": "priormap-benchmark", "run_batch": "priormap-run-batch"}
 """tools/<name>.py -> its console script."""
 
 

@@ -19,25 +19,26 @@ within ~15 minutes; library fitting is the slow part (`--library-steps`).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
 from pathlib import Path
 
+from engine.benchmarks.batch import Pair, folder_name, run_pairs
 from engine.benchmarks.scene_data import ensure_scene, mujoco_renderer_factory
-from engine.benchmarks.summary import columns, format_cell, mapper_config, summary_row
+from engine.benchmarks.summary import columns, format_cell, mapper_config
+from engine.cluster import Resources, add_arguments, uses_ray
 from engine.config import load_config
 from engine.datasets import open_sequence
 from engine.evaluation.config import EvaluationConfig
-from engine.evaluation.report import write_outputs
-from engine.evaluation.run import evaluate_run
 from engine.library.descriptor import make_descriptor
-from engine.library.fit import FitConfig, MeshFitConfig
+from engine.library.fit import FitConfig, MeshFitConfig, mesh_sources
 from engine.library.from_run import RunEntryConfig
 from engine.library.matching import GroundTruthMatcher, judge_match
+from engine.library.parallel_build import build_mesh_entries
 from engine.library.populate import add_mesh_entries, add_run_entries
 from engine.library.store import Library
-from engine.run import reconstruct
 from kernels.common.atomic_io import write_json, write_text
 
 ROWS = {
@@ -58,20 +59,37 @@ ROWS = {
 
 
 def build_mesh_library(scene_dir: Path, library_dir: Path, args, fit_config_path: Path, log) -> None:
-    """The mesh library of a generated scene: its canonical meshes, rendered with MuJoCo and fitted."""
+    """The mesh library of a generated scene: its canonical meshes, rendered with MuJoCo and fitted (one
+    Ray task per mesh with --workers > 1 or --ray-address)."""
     log(f"building the mesh library {library_dir} from {scene_dir / 'seq0'}")
     mapper = load_config(fit_config_path, backend=args.backend, seed=args.seed)
     config = MeshFitConfig(views=args.library_views, image_size=args.library_size,
                            fit=FitConfig(steps=args.library_steps, rays_per_step=args.library_rays, seed=args.seed,
                                          mapper=mapper))
-    add_mesh_entries(Library(library_dir), [str(scene_dir / "seq0")], config, make_descriptor("handcrafted"),
-                     mujoco_renderer_factory)
+    library, sources = Library(library_dir), [str(scene_dir / "seq0")]
+    if not uses_ray(args.workers, args.ray_address):
+        add_mesh_entries(library, sources, config, make_descriptor("handcrafted"), mujoco_renderer_factory)
+        return
+    outcomes = build_mesh_entries(mesh_sources(sources, None), config, library,
+                                  descriptor_factory=functools.partial(make_descriptor, "handcrafted"),
+                                  renderer_factory=mujoco_renderer_factory, workers=args.workers,
+                                  address=args.ray_address, resources=Resources(num_gpus=0.5 if args.backend == "gpu"
+                                                                                else 0.0),
+                                  progress=False, log=log)
+    failed = [f"{outcome.key}: {outcome.error}" for outcome in outcomes.values() if not outcome.ok]
+    if failed:
+        raise RuntimeError("mesh library fits failed: " + "; ".join(failed))
 
 
 def build_video_library(run_dir: Path, library_dir: Path, backend: str, log) -> None:
     """The prior-video library of a finished run: every object model it holds."""
     log(f"building the video library {library_dir} from {run_dir}")
     add_run_entries(Library(library_dir), run_dir, RunEntryConfig(backend=backend), make_descriptor("handcrafted"))
+
+
+def row_scores(run_dir: Path, sequence_dir: Path, *, library_dir: Path, add_s_m: float) -> dict:
+    """The batch runner's extra row values of a run with a library (engine.benchmarks.batch.Pair.extra_scores)."""
+    return rr_scores(run_dir, library_dir, sequence_dir, add_s_m)
 
 
 def rr_scores(run_dir: Path, library_dir: Path, sequence_dir: Path, add_s_m: float) -> dict:
@@ -112,6 +130,8 @@ def markdown_table(result: dict) -> str:
         for name, row in rows.items():
             cells = [format_cell(key, row) for key, _ in cols + extra]
             lines.append(f"| {scene} | {name} | " + " | ".join(cells) + " |")
+    failed = [(scene, name, error) for scene, rows in result.get("failed", {}).items() for name, error in rows.items()]
+    lines += [""] * bool(failed) + [f"Failed: {scene} / {name}: {error}" for scene, name, error in failed]
     s = result["settings"]
     lines += ["", f"Object means, surface protocol; seen = GT and reconstruction culled with the run's frames. "
                   f"{s['frames']} frames at {s['width']}x{s['height']}, mapper preset {s['preset']}, backend "
@@ -146,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--backend", choices=("cpu", "gpu"), default="cpu", help="Taichi/Warp backend (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="seed of scenes, libraries and runs (default 0)")
     parser.add_argument("--density", type=float, default=10.0, help="evaluation samples per cm^2 (default 10)")
+    add_arguments(parser, "runs (and mesh-library fits)")
     return parser
 
 
@@ -155,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [name for name in rows if name not in ROWS]
     if unknown:
         print(f"error: unknown rows {unknown} (valid: {list(ROWS)})", file=sys.stderr)
+        return 2
+    if args.workers < 1:
+        print("error: --workers must be >= 1", file=sys.stderr)
         return 2
     log = lambda message: print(message, file=sys.stderr)
     base = mapper_config(args.preset, None, args.backend, args.seed)
@@ -186,26 +210,38 @@ def main(argv: list[str] | None = None) -> int:
         video_library_s = time.perf_counter() - started
         result["scenes"][scene], result["runs"][scene] = {}, {"mesh_library_s": mesh_library_s,
                                                               "video_library_s": video_library_s}
+        pairs = []
         for name in rows:
             library, overrides, sequence_key = ROWS[name]
             priors = {} if library is None else {"library": str(libraries[library].resolve()), **overrides}
             config = mapper_config(args.preset, None, args.backend, args.seed, priors=priors)
-            run_dir = args.out / scene / name.replace(":", "").replace(",", "").replace(" ", "_")
-            log(f"{scene}: {name} -> {run_dir}")
-            run = reconstruct(sequences[sequence_key], run_dir, config=config, progress=False, log=log)
-            metrics = evaluate_run(run_dir, sequences[sequence_key], evaluation)
-            write_outputs(metrics, run_dir / "eval")
-            row = summary_row(metrics, run.timings, evaluation.thresholds_m)
+            extra = None
             if library is not None:
-                scores = rr_scores(run_dir, libraries[library], sequences[sequence_key], args.add_s_cm / 100.0)
-                row.update({k: v for k, v in scores.items() if k != "pose_errors"})
-                result["runs"][scene][name] = {"run": str(run_dir), "pose_errors": scores["pose_errors"],
-                                               "priors_ms_per_frame": run.timings["mean"].get("priors_ms")}
-            result["scenes"][scene][name] = row
+                extra = functools.partial(row_scores, library_dir=libraries[library], add_s_m=args.add_s_cm / 100.0)
+            pairs.append(Pair(scene, name, "ours", config, args.out / scene / folder_name(name), evaluation,
+                              dataset=sequences[sequence_key], extra_scores=extra))
+
+        def finished(pair, outcome, scene=scene):
+            if outcome.ok:
+                row = dict(outcome.value["row"])
+                pose_errors = row.pop("pose_errors", None)
+                result["scenes"][scene][pair.method] = row
+                if pose_errors is not None:
+                    result["runs"][scene][pair.method] = {
+                        "run": outcome.value["run"], "pose_errors": pose_errors,
+                        "priors_ms_per_frame": outcome.value["timings_mean_ms"].get("priors_ms")}
+            else:
+                result.setdefault("failed", {}).setdefault(scene, {})[pair.method] = outcome.error
+                log(f"error: {pair.key}: {outcome.error} (log: {pair.log_file})")
             write_json(args.out / "priors.json", result)
+
+        run_pairs(pairs, {}, workers=args.workers, address=args.ray_address, progress=sys.stderr.isatty(),
+                  on_row=finished, log=log)
+        result["scenes"][scene] = {name: result["scenes"][scene][name] for name in rows
+                                   if name in result["scenes"][scene]}  # the table in the rows' order
     table = markdown_table(result)
     write_json(args.out / "priors.json", result)
     write_text(args.out / "priors.md", table)
     print(table)
     log(f"wrote {args.out / 'priors.json'} and {args.out / 'priors.md'}")
-    return 0
+    return 2 if any(result.get("failed", {}).values()) else 0
