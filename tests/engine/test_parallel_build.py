@@ -7,7 +7,7 @@ import json
 import pytest
 
 from engine.library.store import ARRAYS_FILE, ENTRY_FILE, Library
-from tests.engine.test_library_build_tool import _tool
+from engine.cli.build_library import main as build_library_main
 
 TINY_BUILD = ["--views", "4", "--size", "64", "--steps", "5", "--rays", "128", "--seed", "2", "--no-progress"]
 
@@ -25,11 +25,11 @@ def _comparable(entry_json: str) -> dict:
 def test_parallel_mesh_build_gives_the_serial_builds_bytes(smoke_scene, tmp_path, capsys):
     ray = pytest.importorskip("ray")
     serial, parallel = tmp_path / "serial", tmp_path / "parallel"
-    assert _tool().main(["meshes", str(smoke_scene), "--out", str(serial), "--workers", "1", *TINY_BUILD]) == 0
+    assert build_library_main(["meshes", str(smoke_scene), "--out", str(serial), "--workers", "1", *TINY_BUILD]) == 0
     assert not ray.is_initialized()  # the serial build needs no Ray
     capsys.readouterr()
     try:
-        assert _tool().main(["meshes", str(smoke_scene), "--out", str(parallel), "--workers", "2", *TINY_BUILD]) == 0
+        assert build_library_main(["meshes", str(smoke_scene), "--out", str(parallel), "--workers", "2", *TINY_BUILD]) == 0
         lines = [line for line in capsys.readouterr().out.splitlines() if "final loss" in line]
     finally:
         ray.shutdown()
@@ -42,6 +42,6 @@ def test_parallel_mesh_build_gives_the_serial_builds_bytes(smoke_scene, tmp_path
         assert _comparable((parallel / name / ENTRY_FILE).read_text()) == \
             _comparable((serial / name / ENTRY_FILE).read_text()), name
     # Entries exist now: the parallel build refuses before fitting anything, as the serial one does.
-    assert _tool().main(["meshes", str(smoke_scene), "--out", str(parallel), "--workers", "2", *TINY_BUILD]) == 2
+    assert build_library_main(["meshes", str(smoke_scene), "--out", str(parallel), "--workers", "2", *TINY_BUILD]) == 2
     assert "exist in" in capsys.readouterr().err
     assert not ray.is_initialized()
