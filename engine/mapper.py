@@ -23,8 +23,8 @@ from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
 from engine.meshing import extract_mesh
 from engine.objects import ObjectRecord
 from engine.preprocess import clean_frame
-from kernels.reference.losses import LossConfig as KernelLossConfig
-from kernels.reference.pointcloud import ObjectCloudConfig
+from kernels.host.losses import LossConfig as KernelLossConfig
+from kernels.host.pointcloud import ObjectCloudConfig
 from kernels.spec import ModelSpec
 from kernels.taichi.adamw import AdamWConfig, adamw_step
 from kernels.taichi.neural_field import build_kernels

@@ -50,7 +50,7 @@ def main(argv) -> int:
 
     from kernels.taichi import runtime
     runtime.init(args.backend)
-    from kernels.reference import synthetic_batch
+    from kernels.host import synthetic_batch
     from kernels.taichi.adamw import AdamWConfig, adamw_step
     from kernels.taichi.neural_field import (LossConfig, as_ndarray, build_kernels, gradient_arrays,
                                              param_arrays)

@@ -128,7 +128,7 @@ def fit_object(views: Sequence, box_lower, box_upper, config: FitConfig = FitCon
     from engine.backend import select
     from engine.keyframes import FrameStore, enlarged_boxes
     from engine.objects import cube_transform
-    from kernels.reference.losses import LossConfig as KernelLossConfig
+    from kernels.host.losses import LossConfig as KernelLossConfig
     from kernels.taichi.adamw import adamw_step
     from kernels.taichi.neural_field import build_kernels
     from kernels.taichi.params import ObjectModels

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kernels.reference.init import PARAMETER_GROUPS
+from kernels.host.init import PARAMETER_GROUPS
 
 GRID_GROUPS = ("grid_shape", "grid_color")
 MLP_GROUPS = ("mlp_geometry", "mlp_color")

@@ -9,16 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kernels.host.culling import OBJECT_TAU, check_stride
 from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_points, as_pose, project_to_pixels
-
-OBJECT_TAU = 0.02
-SCENE_TAU = 0.03
-
-
-def check_stride(stride: int) -> int:
-    if int(stride) != stride or stride < 1:
-        raise ValueError(f"stride must be a positive integer number of frames, got {stride}")
-    return int(stride)
 
 
 def frame_visibility(vertices: np.ndarray, depth, T_wc, intrinsics, tau: float) -> np.ndarray:

@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from kernels.host.init import identity_frame
 from kernels.spec import ModelSpec
+
+__all__ = ["inside_unit_cube", "cell_corners", "identity_frame", "frequency_embedding", "embedding",
+           "embedding_backward"]
 
 
 def inside_unit_cube(x_cube: np.ndarray) -> np.ndarray:
@@ -39,21 +43,6 @@ def cell_corners(spec: ModelSpec, x_cube: np.ndarray) -> tuple[np.ndarray, np.nd
             indices[:, level, corner] = offset + (vertex[:, 2] * n + vertex[:, 1]) * n + vertex[:, 0]
             weights[:, level, corner] = np.prod(np.where(bits == 1, frac, 1.0 - frac), axis=1)
     return indices, weights
-
-
-def identity_frame() -> np.ndarray:
-    """The encoding frame of a new frequency model, flat [12]: u = 2 x - 1, the cube onto [-1, 1]^3."""
-    return np.concatenate([2.0 * np.eye(3), -np.ones((3, 1))], axis=1).ravel()
-
-
-def reframe(frame: np.ndarray, old_world_to_cube: np.ndarray, new_world_to_cube: np.ndarray) -> np.ndarray:
-    """The frame [12] giving every world point the encoding coordinates u it had before the box
-    moved from `old_world_to_cube` to `new_world_to_cube` ([3, 4] each)."""
-    def homogeneous(affine):
-        return np.vstack([np.asarray(affine, np.float64).reshape(3, 4), [0.0, 0.0, 0.0, 1.0]])
-
-    cube_to_u = homogeneous(frame) @ homogeneous(old_world_to_cube) @ np.linalg.inv(homogeneous(new_world_to_cube))
-    return cube_to_u[:3].ravel()
 
 
 def frequency_embedding(spec: ModelSpec, frame: np.ndarray, x_cube: np.ndarray) -> np.ndarray:

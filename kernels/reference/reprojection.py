@@ -16,10 +16,9 @@ Returned per label: (fraction in mask, fraction not in front, number of points).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from kernels.host.reprojection import DEPTH_TOLERANCE, MASK_WINDOW, ReprojectionResult, check_labels
 from kernels.reference.geometry_inputs import (
     as_depth,
     as_intrinsics,
@@ -28,28 +27,6 @@ from kernels.reference.geometry_inputs import (
     as_pose,
     project_to_pixels,
 )
-
-DEPTH_TOLERANCE = 0.02
-MASK_WINDOW = 1
-
-
-@dataclass(frozen=True)
-class ReprojectionResult:
-    """Agreement of a point cloud with one frame."""
-
-    in_mask: float
-    """Fraction of points projecting into the object's mask (window-tolerant); NaN without points."""
-    not_in_front: float
-    """Fraction of points not in front of the measured depth by more than the tolerance."""
-    points: int
-    """Number of points checked."""
-
-
-def check_labels(point_labels, count: int) -> np.ndarray:
-    labels = np.asarray(point_labels)
-    if labels.shape != (count,) or not np.issubdtype(labels.dtype, np.integer):
-        raise ValueError(f"point_labels: expected [{count}] integers, got shape {labels.shape} {labels.dtype}")
-    return np.ascontiguousarray(labels, dtype=np.int32)
 
 
 def point_flags(points, point_labels, labels, depth, T_wc, intrinsics, tolerance, window):

@@ -24,15 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kernels.host.resample import GRID_CHANNELS, INSIDE_TOLERANCE_CELLS, MOMENT_CHANNELS, relative_transform
 from kernels.spec import ModelSpec
-
-INSIDE_TOLERANCE_CELLS = 1e-3
-"""How far (in cells of the level) outside the old grid a vertex may fall and still count as
-inside; absorbs rounding when old and new boxes share a face, so every backend and precision
-makes the same inside/outside decision."""
-
-GRID_CHANNELS = ("grid_shape", "grid_color")
-MOMENT_CHANNELS = ("adam_m_grid_shape", "adam_v_grid_shape", "adam_m_grid_color", "adam_v_grid_color")
 
 
 def level_vertex_indices(n: int) -> np.ndarray:
@@ -65,22 +58,6 @@ def encode_grid(grid: np.ndarray, spec: ModelSpec, points_cube: np.ndarray) -> n
     """[P, L] embedding of cube points: one trilinear sample per level of a flat grid [G]."""
     return np.stack([trilinear_sample_level(grid[offset:offset + n**3], n, points_cube)
                      for n, offset in zip(spec.resolutions, spec.level_offsets)], axis=1)
-
-
-def relative_transform(old_world_to_cube: np.ndarray, new_world_to_cube: np.ndarray):
-    """(M [3, 3], t [3]) with x_old_cube = M x_new_cube + t, from two 3x4 maps [A | b].
-
-    Equal A give M = I exactly (not up to rounding), so an unchanged or translated box keeps
-    vertex-aligned samples exact.
-    """
-    old = np.asarray(old_world_to_cube, np.float64)
-    new = np.asarray(new_world_to_cube, np.float64)
-    a_old, b_old, a_new, b_new = old[:, :3], old[:, 3], new[:, :3], new[:, 3]
-    if np.array_equal(a_old, a_new):
-        linear = np.eye(3)
-    else:
-        linear = a_old @ np.linalg.inv(a_new)
-    return linear, b_old - linear @ b_new
 
 
 def resample_level(level_values: np.ndarray, n: int, linear: np.ndarray, offset: np.ndarray,

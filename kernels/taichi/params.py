@@ -19,7 +19,7 @@ Arrays (dtype = the container's float type unless noted):
 import numpy as np
 import taichi as ti
 
-from kernels.reference.init import PARAMETER_GROUPS, initial_parameters
+from kernels.host.init import PARAMETER_GROUPS, initial_parameters
 from kernels.spec import ModelSpec
 
 FROZEN_GRIDS = 0
@@ -245,7 +245,7 @@ class ObjectModels:
 
     # ------------------------------------------------------------------ initialisation
     def initialise(self, slots, seed: int) -> None:
-        """Fresh seeded models in `slots` (see `kernels.reference.init` for the distributions).
+        """Fresh seeded models in `slots` (see `kernels.host.init` for the distributions).
 
         Each slot's values depend only on (seed, slot). Moments, gradients and step counters of
         those slots are zeroed, and so are their frozen flags, except that a frequency-encoded

@@ -11,7 +11,7 @@ crosses the host. The per-slot maps travel in one small upload into cached scrat
 growth costs one host->device copy and two launches whatever the number of objects.
 
 A frequency-encoded model has no grid to resample: its encoding frame (the "grid" rows, see
-kernels/spec.py) is re-expressed on the host (`kernels.reference.encoding.reframe`), so each world
+kernels/spec.py) is re-expressed on the host (`kernels.host.resample.reframe`), so each world
 point keeps its encoding and the field is unchanged; only a larger part of it is now inside the box.
 """
 import functools
@@ -19,9 +19,8 @@ import functools
 import numpy as np
 import taichi as ti
 
-from kernels.reference.encoding import reframe
-from kernels.reference.init import FRESH_SCALE, fresh_seed
-from kernels.reference.resample import GRID_CHANNELS, INSIDE_TOLERANCE_CELLS, MOMENT_CHANNELS, relative_transform
+from kernels.host.init import FRESH_SCALE, fresh_seed
+from kernels.host.resample import GRID_CHANNELS, INSIDE_TOLERANCE_CELLS, MOMENT_CHANNELS, reframe, relative_transform
 from kernels.spec import ModelSpec
 from kernels.taichi.params import ObjectModels, validate_transforms
 from kernels.taichi.sampler import pcg_hash

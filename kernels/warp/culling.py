@@ -1,4 +1,4 @@
-"""Visibility culling of GT mesh vertices in Warp; the rule is in `kernels.reference.culling`.
+"""Visibility culling of GT mesh vertices in Warp; the rule is specified in `kernels.reference.culling`.
 
 `VisibilityAccumulator` streams frames (a running OR on the device), so a long sequence never has
 to sit in memory; `seen_vertices` is the one-call form for stacked arrays or any iterable.
@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from kernels.reference.culling import OBJECT_TAU, SCENE_TAU, check_stride
+from kernels.host.culling import OBJECT_TAU, SCENE_TAU, check_stride
 from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_points, as_pose
 from kernels.warp.camera import intrinsics_argument, nearest_pixel, pose_arguments, world_to_camera
 

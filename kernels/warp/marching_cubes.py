@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 from warp.geometry import IsoSurfaceMarchingCubes
 
-from kernels.reference.marching_cubes import OCCUPANCY_LEVEL, check_lattice, prepare_field, to_world
+from kernels.host.marching_cubes import OCCUPANCY_LEVEL, check_lattice, prepare_field, to_world
 
 __all__ = ["marching_cubes", "OCCUPANCY_LEVEL"]
 

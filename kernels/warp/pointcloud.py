@@ -1,7 +1,7 @@
 """Per-object voxel clouds and box growth from masked depth, in Warp (once per frame).
 
 Semantics (pixel counts, voxel clouds, the max_voxels bound by coarsening, the stray-pixel rule
-and box growth) are specified in `kernels.reference.pointcloud` and `kernels.reference.boxes`;
+and box growth) are specified in `kernels.reference.pointcloud` and `kernels.host.boxes`;
 `ObjectClouds` here gives the same results as `ReferenceObjectClouds`, with all objects of a frame
 handled in a fixed number of launches.
 
@@ -18,20 +18,20 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from kernels.reference.boxes import grow_boxes
-from kernels.reference.geometry_inputs import (MAX_INSTANCE_ID, as_depth, as_intrinsics, as_label_image, as_pose,
-                                              count_mask_pixels)
-from kernels.reference.pointcloud import (
+from kernels.host.boxes import grow_boxes
+from kernels.host.pointcloud import (
     NEIGHBOUR_OFFSETS,
     GrowthReport,
     ObjectBoxes,
     ObjectCloudConfig,
     VoxelCloud,
-    _pack,
     accepted_voxels,
     check_object_frame,
+    pack_keys,
     sort_cloud,
 )
+from kernels.reference.geometry_inputs import (MAX_INSTANCE_ID, as_depth, as_intrinsics, as_label_image, as_pose,
+                                              count_mask_pixels)
 from kernels.warp.camera import backproject_pixel, intrinsics_argument, pose_arguments
 
 wp.set_module_options({"enable_backward": False})
@@ -406,7 +406,7 @@ DENSE_LOOKUP_CELLS = 1 << 23
 
 
 def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray]:
-    """`kernels.reference.pointcloud.accepted_voxels` of several clouds at once.
+    """`kernels.host.pointcloud.accepted_voxels` of several clouds at once.
 
     parts: [(keys [N, 3] int64, frames [N], neighbours [N]), ...]. The candidates of every cloud
     are shifted apart (relative keys, then consecutive x ranges with a gap of 2 voxels) so no
@@ -448,7 +448,7 @@ def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray
 
 def component_roots(keys: np.ndarray) -> np.ndarray:
     """[N] smallest index of each voxel's 26-connected component (the union-find of
-    `kernels.reference.pointcloud.large_components`)."""
+    `kernels.host.pointcloud.large_components`)."""
     count = len(keys)
     first, second = [], []
     lower = keys.min(axis=0) - 1
@@ -465,11 +465,11 @@ def component_roots(keys: np.ndarray) -> np.ndarray:
             first.append(np.flatnonzero(found))
             second.append(other[found])
     else:
-        packed = _pack(keys)
+        packed = pack_keys(keys)
         order = np.argsort(packed)
         sorted_keys = packed[order]
         for offset in NEIGHBOUR_OFFSETS[:13]:
-            target = _pack(keys + offset)
+            target = pack_keys(keys + offset)
             position = np.minimum(np.searchsorted(sorted_keys, target), count - 1)
             found = sorted_keys[position] == target
             first.append(np.flatnonzero(found))

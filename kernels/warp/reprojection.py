@@ -1,16 +1,11 @@
-"""Reprojection check (registration validation) in Warp; rule in `kernels.reference.reprojection`."""
+"""Reprojection check (registration validation) in Warp; rule specified in `kernels.reference.reprojection`."""
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
 
+from kernels.host.reprojection import DEPTH_TOLERANCE, MASK_WINDOW, ReprojectionResult, check_labels
 from kernels.reference.geometry_inputs import as_depth, as_intrinsics, as_label_image, as_points, as_pose
-from kernels.reference.reprojection import (
-    DEPTH_TOLERANCE,
-    MASK_WINDOW,
-    ReprojectionResult,
-    check_labels,
-)
 from kernels.warp.camera import intrinsics_argument, nearest_pixel, pose_arguments, world_to_camera
 
 wp.set_module_options({"enable_backward": False})

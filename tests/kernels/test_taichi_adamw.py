@@ -7,7 +7,7 @@ import pytest
 import taichi as ti
 
 from kernels.reference.adamw import adamw_step_objects
-from kernels.reference.init import PARAMETER_GROUPS
+from kernels.host.init import PARAMETER_GROUPS
 from kernels.spec import ModelSpec
 from kernels.taichi import runtime
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from kernels.reference.init import GRID_INIT_BOUND, PARAMETER_GROUPS, initial_parameters, mlp_layers
+from kernels.host.init import GRID_INIT_BOUND, PARAMETER_GROUPS, initial_parameters, mlp_layers
 from kernels.spec import ModelSpec
 from kernels.taichi import runtime
 

@@ -228,7 +228,7 @@ def test_launch_count_does_not_depend_on_the_number_of_objects(monkeypatch):
 
 
 def test_fresh_values_are_a_uniform_hash_of_seed_slot_grid_and_vertex():
-    from kernels.reference.init import GRID_INIT_BOUND, fresh_seed
+    from kernels.host.init import GRID_INIT_BOUND, fresh_seed
 
     values = fresh_grid_values(SPEC, 3, 2)
     assert values.shape == (2, SPEC.grid_size)

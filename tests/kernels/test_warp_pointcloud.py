@@ -6,8 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from kernels.reference.boxes import grow_boxes
-from kernels.reference.pointcloud import ObjectCloudConfig, ReferenceObjectClouds
+from kernels.host.boxes import grow_boxes
+from kernels.host.pointcloud import ObjectCloudConfig
+from kernels.reference.pointcloud import ReferenceObjectClouds
 from kernels.warp.pointcloud import ObjectClouds
 from kernels.warp.runtime import device
 from tests.kernels.warp_scene import backends, load_mesh, load_smoke, mesh_distance
@@ -264,7 +265,7 @@ def test_batched_acceptance_matches_one_reference_call_per_cloud(dense, monkeypa
     """Rule (c) of several clouds labelled together gives each cloud's reference flags (both the
     dense-volume and the sorted-search neighbour look-ups)."""
     import kernels.warp.pointcloud as pointcloud
-    from kernels.reference.pointcloud import accepted_voxels
+    from kernels.host.pointcloud import accepted_voxels
 
     if not dense:
         monkeypatch.setattr(pointcloud, "DENSE_LOOKUP_CELLS", 0)

@@ -3,7 +3,7 @@
 The box of an object is an axis-aligned box in the object's frame (the world frame for objects
 started from scratch, the registered rotated frame for library objects). Each frame in which the
 object counts (mask >= 100 pixels), the bounds of the object's accepted points (see
-`kernels.reference.pointcloud` for which points are accepted) update two boxes:
+`kernels.host.pointcloud` for which points are accepted) update two boxes:
 
 - the points' bounds are first padded by half a voxel on every side, because each accepted point
   stands for a voxel cell (this also keeps flat objects from getting a zero-thickness box);

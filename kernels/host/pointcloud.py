@@ -1,0 +1,180 @@
+"""Host-side pieces of the per-object voxel clouds and boxes: their config, result types and the
+acceptance rule (rules (a)-(c) of `kernels.reference.pointcloud`, whose docstring specifies the
+clouds). Shared by `kernels.warp.pointcloud` and its float64 twin."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kernels.host.boxes import BOX_MARGIN
+from kernels.reference.geometry_inputs import as_pose
+
+NEIGHBOUR_OFFSETS = np.array(
+    [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
+    dtype=np.int64,
+)
+
+
+@dataclass(frozen=True)
+class ObjectCloudConfig:
+    """Settings of the per-object voxel clouds and boxes."""
+
+    voxel_size: float = 0.01
+    """Initial edge of a cloud voxel, metres; doubles for an object whose cloud would exceed max_voxels."""
+    max_voxels: int = 4096
+    """Most voxels one object's cloud holds (memory per object is fixed by it)."""
+    min_mask_pixels: int = 100
+    """A frame counts for an object only if its mask has at least this many pixels (paper: 100)."""
+    edge_window: int = 2
+    """Half-size of the window searched for nearer same-id pixels, pixels (0 = keep every pixel)."""
+    edge_jump: float = 0.05
+    """A masked pixel this much farther than a same-id pixel in its window is dropped, metres."""
+    min_frames: int = 2
+    """A voxel reaches the box only if seen in at least this many distinct frames."""
+    min_neighbours: int = 1
+    """A voxel reaches the box only if at least this many of its 26 neighbour voxels are occupied."""
+    box_margin: float = BOX_MARGIN
+    """Fraction of the box extent added when a box grows (half on each side; paper: 10 %)."""
+    min_component_fraction: float = 0.5
+    """A voxel reaches the box only if its connected component has this fraction of the largest one's voxels."""
+    max_coarsenings: int = 16
+    """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
+
+    def __post_init__(self):
+        if not self.voxel_size > 0:
+            raise ValueError(f"voxel_size must be positive metres, got {self.voxel_size}")
+        if self.max_voxels < 8:
+            raise ValueError(f"max_voxels must be >= 8, got {self.max_voxels}")
+        if self.min_mask_pixels < 1 or self.min_frames < 1 or not 0 <= self.min_neighbours <= 26:
+            raise ValueError("min_mask_pixels, min_frames must be >= 1 and min_neighbours in [0, 26]")
+        if not 0 <= self.min_component_fraction <= 1:
+            raise ValueError(f"min_component_fraction must lie in [0, 1], got {self.min_component_fraction}")
+        if self.edge_window < 0 or not self.edge_jump > 0:
+            raise ValueError("edge_window must be >= 0 pixels and edge_jump > 0 metres")
+        if self.box_margin < 0:
+            raise ValueError(f"box_margin must be >= 0, got {self.box_margin}")
+
+
+@dataclass
+class GrowthReport:
+    """What one `integrate` call did."""
+
+    frame: int
+    """0-based index of the integrated frame (number of earlier `integrate` calls)."""
+    pixel_counts: dict[int, int]
+    """Mask pixels per instance id present in the frame (background excluded)."""
+    counted: np.ndarray
+    """Instance ids whose mask reached min_mask_pixels: their points were integrated (ascending)."""
+    grew: np.ndarray
+    """Instance ids whose box changed this frame, new boxes included: resample their grids."""
+    new_boxes: np.ndarray
+    """Instance ids that got their first box this frame (a subset of grew)."""
+    coarsened: np.ndarray
+    """Instance ids whose voxel size doubled this frame to stay within max_voxels."""
+
+
+@dataclass
+class VoxelCloud:
+    """One object's voxel cloud, voxels sorted by integer key (i, j, k)."""
+
+    voxel_size: float
+    keys: np.ndarray
+    """[N, 3] int64 voxel indices, key = floor(point / voxel_size)."""
+    points: np.ndarray
+    """[N, 3] float64 world points: mean of the observations in each voxel."""
+    observations: np.ndarray
+    """[N] int64 number of pixels that fell in the voxel over all frames."""
+    frames: np.ndarray
+    """[N] int64 distinct frames that saw the voxel (a lower bound after coarsening)."""
+    neighbours: np.ndarray
+    """[N] int64 occupied voxels among the 26 neighbours."""
+    accepted: np.ndarray
+    """[N] bool: passes the min_frames / min_neighbours rule, so it shapes the box."""
+
+
+@dataclass
+class ObjectBoxes:
+    """All objects' boxes, in slot order."""
+
+    instance_ids: np.ndarray
+    """[K] int64."""
+    lower: np.ndarray
+    """[K, 3] float64 box minimum in the object frame (NaN where has_box is False)."""
+    upper: np.ndarray
+    """[K, 3] float64 box maximum in the object frame."""
+    has_box: np.ndarray
+    """[K] bool: False until the object has accepted voxels."""
+    rotation: np.ndarray
+    """[K, 3, 3] world -> object rotation R (x_obj = R x_world + t)."""
+    translation: np.ndarray
+    """[K, 3] world -> object translation t."""
+
+
+def pack_keys(keys: np.ndarray) -> np.ndarray:
+    offset = 1 << 20
+    return (keys[:, 0] + offset) | ((keys[:, 1] + offset) << 21) | ((keys[:, 2] + offset) << 42)
+
+
+def large_components(keys: np.ndarray, min_fraction: float) -> np.ndarray:
+    """[N] bool: voxel belongs to a 26-connected component with >= min_fraction of the largest's size."""
+    count = len(keys)
+    if count == 0 or min_fraction <= 0:
+        return np.ones(count, bool)
+    packed = pack_keys(keys)
+    order = np.argsort(packed)
+    sorted_keys = packed[order]
+    first, second = [], []
+    for offset in NEIGHBOUR_OFFSETS[:13]:  # one of each +/- pair
+        target = pack_keys(keys + offset)
+        position = np.minimum(np.searchsorted(sorted_keys, target), count - 1)
+        found = sorted_keys[position] == target
+        first.append(np.flatnonzero(found))
+        second.append(order[position[found]])
+    a, b = np.concatenate(first), np.concatenate(second)
+    parent = np.arange(count)
+    while True:
+        root_a, root_b = parent[a], parent[b]
+        differ = root_a != root_b
+        if not differ.any():
+            break
+        smaller = np.minimum(root_a, root_b)[differ]
+        np.minimum.at(parent, root_a[differ], smaller)
+        np.minimum.at(parent, root_b[differ], smaller)
+        while True:  # path compression until every node points at its root
+            compressed = parent[parent]
+            if np.array_equal(compressed, parent):
+                break
+            parent = compressed
+    sizes = np.bincount(parent, minlength=count)
+    return sizes[parent] >= min_fraction * sizes.max()
+
+
+def accepted_voxels(keys, frames, neighbours, config: ObjectCloudConfig) -> np.ndarray:
+    """[N] bool: the voxels that shape the box (rules (a)-(c) of the module docstring)."""
+    candidate = (frames >= config.min_frames) & (neighbours >= config.min_neighbours)
+    accepted = np.zeros(len(keys), bool)
+    accepted[candidate] = large_components(keys[candidate], config.min_component_fraction)
+    return accepted
+
+
+def sort_cloud(cloud: VoxelCloud) -> VoxelCloud:
+    """The same cloud with voxels in lexicographic key order (for comparisons and determinism)."""
+    order = np.lexsort((cloud.keys[:, 2], cloud.keys[:, 1], cloud.keys[:, 0]))
+    return VoxelCloud(
+        cloud.voxel_size, cloud.keys[order], cloud.points[order], cloud.observations[order],
+        cloud.frames[order], cloud.neighbours[order], cloud.accepted[order],
+    )
+
+
+def check_object_frame(rotation, translation) -> tuple[np.ndarray, np.ndarray]:
+    """Validated world -> object rotation [3, 3] and translation [3], float64."""
+    pose = np.eye(4)
+    rotation = np.asarray(rotation, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    if rotation.shape != (3, 3) or translation.shape != (3,):
+        raise ValueError(f"object frame: expected rotation [3, 3] and translation [3], got "
+                         f"{rotation.shape} and {translation.shape}")
+    pose[:3, :3], pose[:3, 3] = rotation, translation
+    as_pose(pose, "object frame (world -> object)")
+    return rotation.copy(), translation.copy()
