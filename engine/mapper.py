@@ -27,7 +27,7 @@ from kernels.host.losses import LossConfig as KernelLossConfig
 from kernels.host.pointcloud import ObjectCloudConfig
 from kernels.spec import ModelSpec
 from kernels.taichi.adamw import AdamWConfig, adamw_step
-from kernels.taichi.neural_field import build_kernels
+from kernels.taichi.field import build_kernels
 from kernels.taichi.params import ObjectModels
 from kernels.taichi.resample import resample_grids
 from kernels.taichi.sampler import RayBatch, build_sampler

@@ -52,7 +52,7 @@ def main(argv) -> int:
     runtime.init(args.backend)
     from kernels.host import synthetic_batch
     from kernels.taichi.adamw import AdamWConfig, adamw_step
-    from kernels.taichi.neural_field import (LossConfig, as_ndarray, build_kernels, gradient_arrays,
+    from kernels.taichi.field import (LossConfig, as_ndarray, build_kernels, gradient_arrays,
                                              param_arrays)
     from kernels.taichi.params import ObjectModels
 

@@ -103,7 +103,7 @@ HOST_CALLS = (
     ("warp:   resample_grids (box growth)", "engine.mapper", "resample_grids"),
     ("optimisation: FrameStore.add", "engine.keyframes", "FrameStore.add"),
     ("optimisation: KeyframeBuffers.schedule", "engine.keyframes", "KeyframeBuffers.schedule"),
-    ("optimisation: train_step", "kernels.taichi.neural_field", "NeuralFieldKernels.train_step"),
+    ("optimisation: train_step", "kernels.taichi.field", "NeuralFieldKernels.train_step"),
     ("optimisation: adamw_step", "engine.mapper", "adamw_step"),
 )
 

@@ -130,7 +130,7 @@ def fit_object(views: Sequence, box_lower, box_upper, config: FitConfig = FitCon
     from engine.objects import cube_transform
     from kernels.host.losses import LossConfig as KernelLossConfig
     from kernels.taichi.adamw import adamw_step
-    from kernels.taichi.neural_field import build_kernels
+    from kernels.taichi.field import build_kernels
     from kernels.taichi.params import ObjectModels
     from kernels.taichi.sampler import RayBatch, build_sampler
 

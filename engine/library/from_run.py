@@ -176,7 +176,7 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     from engine.library.registration import voxel_size_for
     from engine.library.store import ModelParameters, Provenance
     from engine.objects import box_in_cube, cube_transform
-    from kernels.taichi.neural_field import build_kernels
+    from kernels.taichi.field import build_kernels
     from kernels.taichi.params import ObjectModels
 
     run_dir = Path(run_dir)

@@ -11,8 +11,8 @@ def render_model(kernels, models, slot: int, T_wc: np.ndarray, intrinsics: Intri
     The render accumulates weight x colour and weight x depth, so both are divided by the opacity;
     pixels below `min_opacity` are not the object (rgb and depth 0). window (u0, v0, u1, v1): only
     those pixels; box_cube: only that part of the cube, the object's box
-    (kernels.taichi.neural_field.render_image)."""
-    from kernels.taichi.neural_field import render_image
+    (kernels.taichi.field.render_image)."""
+    from kernels.taichi.field import render_image
 
     rgb, depth, opacity = render_image(kernels, models.grid_shape, models.grid_color, models.mlp_geometry,
                                        models.mlp_color, models.world_to_cube, slot, T_wc, intrinsics.fx,

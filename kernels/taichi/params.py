@@ -21,20 +21,34 @@ import taichi as ti
 
 from kernels.host.init import PARAMETER_GROUPS, initial_parameters
 from kernels.spec import ModelSpec
+from kernels.taichi import runtime
+
+PARAM_NAMES = ("grid_shape", "grid_color", "mlp_geometry", "mlp_color", "world_to_cube")
+"""The arrays a neural-field kernel reads, in its argument order."""
+GRADIENT_NAMES = ("grad_grid_shape", "grad_grid_color", "grad_mlp_geometry", "grad_mlp_color")
+"""The gradient arrays a training step writes, in its argument order."""
 
 FROZEN_GRIDS = 0
 """Column of `frozen` for the shape and colour grids."""
 FROZEN_MLPS = 1
 """Column of `frozen` for the geometry and colour MLPs."""
 
-_NUMPY_DTYPES = {ti.f32: np.float32, ti.f64: np.float64}
-
-
 def numpy_dtype(dtype) -> type:
     """numpy twin of a Taichi float type (f32 or f64)."""
-    if dtype not in _NUMPY_DTYPES:
+    if dtype not in (ti.f32, ti.f64):
         raise ValueError(f"object models support ti.f32 or ti.f64, got {dtype!r}")
-    return _NUMPY_DTYPES[dtype]
+    return runtime.numpy_dtype(dtype)
+
+
+def param_arrays(models) -> tuple:
+    """(grid_shape, grid_color, mlp_geometry, mlp_color, world_to_cube) of an `ObjectModels` or of
+    anything with those attributes."""
+    return tuple(getattr(models, name) for name in PARAM_NAMES)
+
+
+def gradient_arrays(models) -> tuple:
+    """(grad_grid_shape, grad_grid_color, grad_mlp_geometry, grad_mlp_color) of an `ObjectModels`."""
+    return tuple(getattr(models, name) for name in GRADIENT_NAMES)
 
 
 def _moment_names(group: str) -> tuple[str, str]:
@@ -78,11 +92,13 @@ def _zero_four(a: ti.types.ndarray(ndim=2), b: ti.types.ndarray(ndim=2),
 class ObjectModels:
     """Parameters, gradients and optimiser state of up to `capacity` object models.
 
-    `dtype` is ti.f32 in production and ti.f64 in tests; containers of both types can coexist.
+    `dtype` is ti.f32 in production and ti.f64 in tests (or their names 'f32', 'f64'); containers of
+    both types can coexist.
     Slots are plain indices; which slots are in use is the engine's business.
     """
 
     def __init__(self, spec: ModelSpec, dtype=ti.f32, capacity: int = 8):
+        dtype = runtime.dtype(dtype) if isinstance(dtype, str) else dtype
         self.spec = spec
         self.dtype = dtype
         self.np_dtype = numpy_dtype(dtype)
@@ -159,13 +175,15 @@ class ObjectModels:
             self._scratch[name] = array
         return array[1]
 
-    def upload_cached(self, name: str, host: np.ndarray, dtype):
+    def upload_cached(self, name: str, host: np.ndarray, dtype=None):
         """A device copy of a small host array, uploaded again only when its contents change.
 
         Every upload to a Taichi ndarray synchronises with the device; per-step inputs that rarely
-        change (slot lists, active flags) thus cost a host comparison instead of a sync.
+        change (slot lists, active flags) thus cost a host comparison instead of a sync. dtype: a
+        Taichi type or its name ('i32', 'f32', ...); default the twin of host's numpy dtype.
         """
         host = np.ascontiguousarray(host)
+        dtype = runtime.twin_of(host.dtype) if dtype is None else runtime.dtype(dtype)
         key = ("upload", name, dtype, host.shape)
         entry = self._scratch.get(f"upload:{name}")
         if entry is None or entry[0] != key:

@@ -58,7 +58,7 @@ def test_fit_object_loss_falls():
     # 0.7, depth 1 cm (below the 1.7 cm sampling band, ~3 cells of the finest grid).
     import taichi as ti
 
-    from kernels.taichi.neural_field import build_kernels, render_image
+    from kernels.taichi.field import build_kernels, render_image
     from kernels.taichi.params import ObjectModels
 
     models = ObjectModels(fitted["spec"], ti.f32, capacity=1)

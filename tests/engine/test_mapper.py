@@ -133,7 +133,7 @@ def _trained_mapper(smoke_scene, frames=12, **overrides):
 
 
 def _render_depth(mapper, record, frame):
-    from kernels.taichi.neural_field import render_image
+    from kernels.taichi.field import render_image
 
     group = mapper.objects_group
     models = group.models

@@ -5,7 +5,7 @@ import os
 import numpy as np
 import taichi as ti
 
-from kernels.reference import synthetic_batch
+from kernels.host import synthetic_batch
 from kernels.spec import ModelSpec
 from kernels.taichi import runtime
 
@@ -13,7 +13,7 @@ from kernels.taichi import runtime
 # in that process: other test modules initialise the CPU runtime).
 runtime.init(os.environ.get("PRIORMAP_TEST_BACKEND", "cpu"))
 
-from kernels.taichi.neural_field import as_ndarray  # noqa: E402
+from kernels.taichi.field import as_ndarray  # noqa: E402
 
 SPEC = ModelSpec()
 RAY_NAMES = ("ray_origin", "ray_dir", "sample_t", "target_rgb", "target_depth", "target_mask", "ray_weight")

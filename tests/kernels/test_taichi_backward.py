@@ -10,7 +10,7 @@ from neural_field_cases import (GRAD_ORDER, PARAM_ORDER, SPEC, make_case, relati
 from kernels.reference import encoding, training
 from kernels.reference.losses import LossConfig
 from kernels.spec import mlp_layer_offsets
-from kernels.taichi.neural_field import as_ndarray, build_kernels
+from kernels.taichi.field import as_ndarray, build_kernels
 
 CONFIG = LossConfig()
 

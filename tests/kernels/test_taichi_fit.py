@@ -8,7 +8,7 @@ import taichi as ti
 from neural_field_cases import SPEC
 from kernels.reference import rendering
 from kernels.taichi.adamw import AdamWConfig, adamw_step
-from kernels.taichi.neural_field import (LossConfig, as_ndarray, build_kernels, gradient_arrays,
+from kernels.taichi.field import (LossConfig, as_ndarray, build_kernels, gradient_arrays,
                                          param_arrays)
 from kernels.taichi.params import ObjectModels
 

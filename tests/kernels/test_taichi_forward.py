@@ -7,7 +7,7 @@ import taichi as ti
 from neural_field_cases import SPEC, make_case, relative_error, rounded, run_train_step, upload
 from kernels.reference import encoding, training
 from kernels.reference.losses import LossConfig
-from kernels.taichi.neural_field import as_ndarray, build_kernels
+from kernels.taichi.field import as_ndarray, build_kernels
 
 TOLERANCE = {ti.f64: 1e-5, ti.f32: 1e-3}
 DTYPES = [pytest.param(ti.f64, id="f64"), pytest.param(ti.f32, id="f32")]

@@ -7,10 +7,11 @@ import pytest
 import taichi as ti
 
 from neural_field_cases import GRAD_ORDER, PARAM_ORDER, relative_error, rounded, run_train_step, upload
-from kernels.reference import encoding, synthetic_batch, training
+from kernels.host import synthetic_batch
+from kernels.reference import encoding, training
 from kernels.reference.losses import LossConfig
 from kernels.spec import ModelSpec, mlp_layer_offsets
-from kernels.taichi.neural_field import as_ndarray, build_kernels
+from kernels.taichi.field import as_ndarray, build_kernels
 from kernels.taichi.params import FROZEN_GRIDS, FROZEN_MLPS, ObjectModels
 from kernels.taichi.resample import resample_grids
 

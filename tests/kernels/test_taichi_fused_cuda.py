@@ -10,7 +10,7 @@ from neural_field_cases import GRAD_ORDER, SPEC, make_case, relative_error, roun
 from kernels.reference import training
 from kernels.reference.losses import LossConfig
 from kernels.taichi import runtime
-from kernels.taichi.neural_field import build_kernels
+from kernels.taichi.field import build_kernels
 
 pytestmark = pytest.mark.skipif(runtime.current_backend() != "gpu",
                                 reason="the shared-memory build of the fused pass needs CUDA")

@@ -5,7 +5,7 @@ import taichi as ti
 
 from neural_field_cases import PARAM_ORDER, SPEC, make_case, relative_error, rounded, upload
 from kernels.reference import training
-from kernels.taichi.neural_field import as_ndarray, build_kernels, render_image
+from kernels.taichi.field import as_ndarray, build_kernels, render_image
 
 DTYPES = [pytest.param(ti.f64, 1e-5, id="f64"), pytest.param(ti.f32, 1e-3, id="f32")]
 

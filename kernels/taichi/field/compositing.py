@@ -1,0 +1,133 @@
+"""Occupancy compositing of one ray, the training losses, and their gradients with respect to every
+sample's occupancy and colour; plus the opening loops of a training launch (accumulators and the
+per-object loss normaliser). Both training passes call these; float64 twins:
+`kernels.reference.rendering` (compositing) and `kernels.reference.losses` (losses).
+
+w_s = o_s T_s with T_s = prod_{j<s} (1 - o_j); C = sum w c, D = sum w t, M = sum w,
+V = sum w (t - D)^2. Per ray L = L_depth + lambda_col L_col + lambda_mask L_mask, scaled by
+ray_weight / sum of the object's ray weights; sqrt(V + eps) is a stop-gradient constant.
+"""
+import functools
+import typing
+
+import taichi as ti
+
+RAY_OUTPUTS = 7
+"""Columns of a training launch's per-ray output: rgb (3), depth, mask, variance, loss."""
+
+
+class Compositing(typing.NamedTuple):
+    begin_step: typing.Callable
+    composite: typing.Callable
+    ray_losses: typing.Callable
+    sample_gradients: typing.Callable
+    store_ray: typing.Callable
+    clear_ray: typing.Callable
+
+
+@functools.lru_cache(maxsize=None)
+def compositing(dt, num_samples: int) -> Compositing:
+    """The ti.funcs for rays of `num_samples` samples (a compile-time constant: unrolled)."""
+    zero = 0.0
+
+    @ti.func
+    def begin_step(grad_grid_shape: ti.template(), grad_grid_color: ti.template(),
+                   grad_mlp_geometry: ti.template(), grad_mlp_color: ti.template(), terms: ti.template(),
+                   object_weight: ti.template(), ray_weight: ti.template(), zero_grads):
+        """The opening loops of both training passes (inlined: each stays a parallel top-level loop):
+        zero the loss accumulators (and the gradients, unless accumulating), sum each object's
+        ray weights (the loss normaliser)."""
+        for b in range(ray_weight.shape[0]):
+            object_weight[b] = 0.0
+            for q in ti.static(range(4)):
+                terms[b, q] = 0.0
+        # (the test sits inside the loops: a loop under an `if` would not be parallelised)
+        for c, g in grad_grid_shape:
+            if zero_grads != 0:
+                grad_grid_shape[c, g] = 0.0
+        for c, g in grad_grid_color:
+            if zero_grads != 0:
+                grad_grid_color[c, g] = 0.0
+        for c, q in grad_mlp_geometry:
+            if zero_grads != 0:
+                grad_mlp_geometry[c, q] = 0.0
+        for c, q in grad_mlp_color:
+            if zero_grads != 0:
+                grad_mlp_color[c, q] = 0.0
+        for b, r in ti.ndrange(ray_weight.shape[0], ray_weight.shape[1]):
+            ti.atomic_add(object_weight[b], ray_weight[b, r])
+
+    @ti.func
+    def composite(o, free, cs, ts):
+        """(rgb, depth, mask, variance, transmittance [S]) of one ray from its samples' occupancy
+        o [S], 1 - o as `free` [S] (exact where o -> 1 in f32), rgb cs [S, 3] and depths ts [S]."""
+        transmittance = ti.Vector([zero] * num_samples, dt=dt)
+        color_r = ti.Vector([zero, zero, zero], dt=dt)
+        depth_r = ti.cast(zero, dt)
+        mask_r = ti.cast(zero, dt)
+        through = ti.cast(1.0, dt)
+        for s in ti.static(range(num_samples)):
+            transmittance[s] = through
+            w = o[s] * through
+            for a in ti.static(range(3)):
+                color_r[a] += w * cs[s, a]
+            depth_r += w * ts[s]
+            mask_r += w
+            through *= free[s]
+        variance_r = ti.cast(zero, dt)
+        for s in ti.static(range(num_samples)):
+            variance_r += o[s] * transmittance[s] * (ts[s] - depth_r) ** 2
+        return color_r, depth_r, mask_r, variance_r, transmittance
+
+    @ti.func
+    def ray_losses(color_r, depth_r, mask_r, variance_r, target_rgb, d_gt, m_gt, scale, color_weight,
+                   mask_weight, variance_epsilon):
+        """(L_depth, L_col, L_mask, dL/dD, dL/dC [3], dL/dM) of one ray, the gradients of
+        scale * (L_depth + lambda_col L_col + lambda_mask L_mask); no depth term where d_gt = 0."""
+        sigma = ti.sqrt(variance_r + variance_epsilon)
+        valid_depth = ti.cast(1.0 if d_gt > 0.0 else 0.0, dt)
+        loss_depth = valid_depth * m_gt * ti.abs(d_gt - depth_r) / sigma
+        g_depth = -valid_depth * m_gt * ti.math.sign(d_gt - depth_r) / sigma * scale
+        loss_color = ti.cast(zero, dt)
+        g_color = ti.Vector([zero, zero, zero], dt=dt)
+        for a in ti.static(range(3)):
+            residual = target_rgb[a] - color_r[a]
+            loss_color += m_gt * ti.abs(residual)
+            g_color[a] = -color_weight * m_gt * ti.math.sign(residual) * scale
+        loss_mask = ti.abs(m_gt - mask_r)
+        g_mask = -mask_weight * ti.math.sign(m_gt - mask_r) * scale
+        return loss_depth, loss_color, loss_mask, g_depth, g_color, g_mask
+
+    @ti.func
+    def sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask):
+        """(dL/do [S], dL/drgb [S, 3]) of every sample, in suffix form (no division by 1 - o):
+        dL/do_s = T_s (g_s - A_{s+1}), g_s = dL/dw_s, A_s = g_s o_s + (1 - o_s) A_{s+1}."""
+        d_occupancy = ti.Vector([zero] * num_samples, dt=dt)
+        d_rgb = ti.Matrix([[zero] * 3 for _ in range(num_samples)], dt=dt)
+        suffix = ti.cast(zero, dt)
+        for s_rev in ti.static(range(num_samples)):
+            s = ti.static(num_samples - 1 - s_rev)
+            g = g_depth * ts[s] + g_mask
+            for a in ti.static(range(3)):
+                g += g_color[a] * cs[s, a]
+            d_occupancy[s] = transmittance[s] * (g - suffix)
+            for a in ti.static(range(3)):
+                d_rgb[s, a] = o[s] * transmittance[s] * g_color[a]
+            suffix = g * o[s] + free[s] * suffix
+        return d_occupancy, d_rgb
+
+    @ti.func
+    def store_ray(ray_out: ti.template(), b, r, color_r, depth_r, mask_r, variance_r, loss):
+        for a in ti.static(range(3)):
+            ray_out[b, r, a] = color_r[a]
+        ray_out[b, r, 3] = depth_r
+        ray_out[b, r, 4] = mask_r
+        ray_out[b, r, 5] = variance_r
+        ray_out[b, r, 6] = loss
+
+    @ti.func
+    def clear_ray(ray_out: ti.template(), b, r):
+        for q in ti.static(range(RAY_OUTPUTS)):
+            ray_out[b, r, q] = 0.0
+
+    return Compositing(begin_step, composite, ray_losses, sample_gradients, store_ray, clear_ray)

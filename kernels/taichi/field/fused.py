@@ -1,0 +1,389 @@
+"""The fused training pass (the CPU default for object-size MLPs; opt-in on CUDA).
+
+Blocks of `threads` threads each own one object and loop over chunks of `rays` rays (56 samples
+by default); per chunk, between barriers: embeddings, every MLP layer as a register-tiled block
+matrix product (`block_mlp`), sigmoids, per-ray compositing and losses, then per layer the weight
+gradient [W | b] += delta^T [input | 1] into the block's accumulators and the input delta in place
+of the input (ReLU-masked), and the encodings' backward (grid gradients: atomics, unless the
+encoding's block variant accumulates them in block memory). Activations never leave block memory
+(`block`): CUDA shared memory, or on the CPU a scratch row per block with the block's threads run
+one after another between barriers (the same code, so the CPU tests check the CUDA algorithm).
+Weight gradients are flushed once per block.
+
+Measured on the 2-core CPU (`python tools/benchmark.py kernels --backend cpu --objects 4 --rays
+1024 --repeats 15 [--training staged]`, f32, load ~4 from other jobs, three interleaved pairs):
+median 122-162 ms per step (0.35-0.47 M samples/s) vs 191-194 ms (0.30 M samples/s) for the staged
+pass. Its CUDA shared-memory build is NOT yet validated: its first version stopped with
+CUDA_ERROR_ILLEGAL_ADDRESS on an H200; this one (no f32 atomics on shared memory, a barrier after
+each block's flush) has not run on a GPU. `tests/kernels/test_taichi_fused_cuda.py` and
+`tools/benchmark.py kernels --training fused` check it there. Its cold compile is slow: ~2 min on
+the GPU machine, 2-4 min on the 2-core CPU (7 min for a vMAP-size MLP).
+"""
+import collections
+import dataclasses
+import functools
+import math
+import os
+import typing
+
+import taichi as ti
+
+from kernels.spec import ModelSpec
+from kernels.taichi.field.block import block_memory
+from kernels.taichi.field.block_mlp import MlpPlan, block_products
+from kernels.taichi.field.common import point_funcs
+from kernels.taichi.field.compositing import compositing
+from kernels.taichi.field.encodings import build_encoding
+from kernels.taichi.field.scratch import Buffers
+
+SHARED_MEMORY_BYTES = 227 * 1024
+"""Shared memory one CUDA block may opt in to on an H100/H200 (the fused pass's block memory)."""
+
+_TrainArrays = collections.namedtuple("_TrainArrays", (
+    "grids", "mlps", "world_to_cube", "grad_grids", "grad_mlps", "slots", "ray_origin", "ray_dir", "sample_t",
+    "target_rgb", "target_depth", "target_mask", "ray_weight", "terms", "object_weight", "ray_out"))
+"""The training kernel's arrays, handed to its functions as one compile-time bundle ((geometry,
+colour) pairs for grids, MLPs and their gradients)."""
+
+
+class FusedOptions(typing.NamedTuple):
+    """Compile-time options of the fused pass (build_kernels documents them)."""
+
+    block_threads: int
+    block_rays: int
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockPlan:
+    """Block memory of the fused training pass: one block trains `rays` rays (`samples` samples)
+    of one object per pass with `threads` threads; CUDA shared memory, or a scratch row per block
+    on the CPU. Offsets are in scalars."""
+
+    threads: int
+    rays: int
+    samples: int
+    mlps: tuple  # (geometry, colour) MlpPlan
+    x: int  # [samples, 3] cube coordinates
+    t: int  # [samples] ray parameter
+    valid: int  # [samples] 1.0 where the ray is weighted and the sample inside the cube
+    field: int  # [samples, 8] occupancy, rgb, 1 - occupancy, 1 - rgb
+    ray_terms: int  # [rays, 4] loss terms of each ray of the pass
+    terms: int  # [4] the block's share of the loss terms
+    encodings: tuple  # (shape, colour) offset of each grid's encoding block memory
+    size: int
+
+    @staticmethod
+    def of(spec: ModelSpec, threads: int, rays: int, encoding_scalars: int = 0) -> "BlockPlan":
+        samples = rays * spec.samples_per_ray
+        cursor = 0
+
+        def take(count: int) -> int:
+            nonlocal cursor
+            start, cursor = cursor, cursor + count
+            return start
+
+        mlps = tuple(MlpPlan.of(widths, samples, threads, take) for widths in (spec.geometry_widths, spec.color_widths))
+        x, t, valid, field, ray_terms, terms = (take(3 * samples), take(samples), take(samples), take(8 * samples),
+                                                take(4 * rays), take(4))
+        encodings = (take(encoding_scalars), take(encoding_scalars))
+        return BlockPlan(threads, rays, samples, mlps, x, t, valid, field, ray_terms, terms, encodings, cursor)
+
+
+def block_plan(spec: ModelSpec, dt, threads: int, rays: int) -> BlockPlan:
+    """The plan of blocks of `threads` threads training `rays` rays per pass."""
+    return BlockPlan.of(spec, threads, rays, build_encoding(spec, dt).block_scalars(threads))
+
+
+class FusedPass:
+    """The fused pass of one (spec, float type, options); one Taichi kernel."""
+
+    fused = True
+
+    def __init__(self, spec: ModelSpec, dt, options: FusedOptions, shared: bool):
+        self.spec, self.dtype, self.options = spec, dt, options
+        self.shared = shared
+        """Block memory in CUDA shared memory (else a scratch row per block, the same algorithm
+        run thread by thread on the CPU)."""
+        self.plan = block_plan(spec, dt, options.block_threads, options.block_rays)
+        block_bytes = self.plan.size * (4 if dt == ti.f32 else 8)
+        if shared and block_bytes > SHARED_MEMORY_BYTES:
+            raise ValueError(f"the fused pass needs {block_bytes} bytes of shared memory per block for this spec "
+                             f"(at most {SHARED_MEMORY_BYTES}); use fewer block_rays or fused_training=False")
+        self.target_blocks = 528 if shared else 4 * (os.cpu_count() or 1)
+        """Blocks per launch to aim for (an H100's 132 SMs x 4; 4 per CPU thread): each block loops
+        over its object's chunks and flushes its gradients once."""
+        self.kernel = _build(spec, dt, self.plan, shared)
+
+    def launch(self, buffers: Buffers, arrays: tuple, scalars: tuple, batch: int, rays: int) -> None:
+        """One launch over `arrays` (the train_step arrays, then terms, object_weight, ray_out)."""
+        chunks = math.ceil(rays / self.plan.rays)
+        blocks_per_object = max(1, min(chunks, math.ceil(self.target_blocks / max(batch, 1))))
+        # CUDA keeps block memory on chip; the CPU gives each block a scratch row.
+        memory = buffers.get("block_memory", (1, 1) if self.shared else (batch * blocks_per_object, self.plan.size))
+        self.kernel(*arrays, memory, *scalars, blocks_per_object)
+
+
+@functools.lru_cache(maxsize=None)
+def fused_pass(spec: ModelSpec, dt, options: FusedOptions, shared: bool) -> FusedPass:
+    """The fused pass, built once per (spec, float type, options, memory kind)."""
+    return FusedPass(spec, dt, options, shared)
+
+
+def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - the phases of one block
+    width = spec.embedding_width
+    num_samples = spec.samples_per_ray
+    threads = plan.threads
+    chunk_rays = plan.rays
+    chunk = plan.samples
+    mlps = plan.mlps
+    memory = block_memory(dt, threads, shared)
+    mget, mset, rounds = memory.get, memory.set, memory.rounds
+    products = block_products(dt, memory, chunk)
+    encoding = build_encoding(spec, dt)
+    encodings = tuple(encoding.block(memory, offset) for offset in plan.encodings)  # shape, colour grid
+    to_cube, inside, sigmoid = point_funcs(dt)
+    rays_ = compositing(dt, num_samples)
+    arr1 = ti.types.ndarray(dtype=dt, ndim=1)
+    arr2 = ti.types.ndarray(dtype=dt, ndim=2)
+    arr3 = ti.types.ndarray(dtype=dt, ndim=3)
+    idx1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    zero = 0.0
+    depth = max(len(mlp.layers) for mlp in mlps)
+    # one chunk's steps, a barrier after each; step k of the backward is layer (layers - 1 - k)
+    phases = (("embed", 0), *(("forward", step) for step in range(depth)), ("field", 0), ("composite", 0),
+              *(pass_ for step in range(depth) for pass_ in (("reduce", step), ("backward", step))),
+              ("grid", 0))
+
+    @ti.func
+    def block_setup(mem: ti.template(), blk, tid, io: ti.template(), slot):
+        """Weights into block memory, accumulators to 0, the encodings' block memory."""
+        for m in ti.static(range(2)):
+            products.load_weights(mem, blk, tid, mlps[m], io.mlps[m], slot)
+        for k in range(rounds(4, tid)):
+            mset(mem, blk, plan.terms + tid + k * threads, 0.0)
+        for m in ti.static(range(2)):
+            encodings[m].setup(mem, blk, tid, io.grids[m], slot)
+
+    @ti.func
+    def block_flush(mem: ti.template(), blk, tid, io: ti.template(), b, slot):
+        for m in ti.static(range(2)):
+            products.flush(mem, blk, tid, mlps[m], io.grad_mlps[m], slot)
+        if tid == 0:
+            for q in ti.static(range(4)):
+                ti.atomic_add(io.terms[b, q], mget(mem, blk, plan.terms + q))
+        for m in ti.static(range(2)):
+            encodings[m].flush(mem, blk, tid, io.grad_grids[m], slot)
+
+    @ti.func
+    def embed_chunk(mem: ti.template(), blk, tid, io: ti.template(), b, slot, c, rays):
+        """Per sample: position, validity (weighted ray, inside the cube) and both embeddings."""
+        for k in range(rounds(chunk, tid)):
+            n = tid + k * threads
+            r = c * chunk_rays + n // num_samples
+            s = n % num_samples
+            t = ti.cast(zero, dt)
+            valid = ti.cast(zero, dt)
+            x = ti.Vector([zero, zero, zero], dt=dt)
+            if r < rays:
+                t = io.sample_t[b, r, s]
+                if io.ray_weight[b, r] > 0.0:
+                    p = ti.Vector([io.ray_origin[b, r, a] + t * io.ray_dir[b, r, a] for a in ti.static(range(3))])
+                    x = to_cube(io.world_to_cube, slot, p)
+                    if inside(x):
+                        valid = 1.0
+            mset(mem, blk, plan.t + n, t)
+            mset(mem, blk, plan.valid + n, valid)
+            for a in ti.static(range(3)):
+                mset(mem, blk, plan.x + 3 * n + a, x[a])
+            for m in ti.static(range(2)):
+                rows = ti.static(mlps[m].rows[0])
+                emb = ti.Vector([zero] * width, dt=dt)
+                if valid > 0.0:
+                    emb = encodings[m].embed(mem, blk, io.grids[m], slot, x)
+                for q in ti.static(range(width)):
+                    mset(mem, blk, rows.offset + n * rows.stride + q, emb[q])
+
+    @ti.func
+    def field_chunk(mem: ti.template(), blk, tid):
+        """Per sample: occupancy and rgb (and their complements, exact where they near 1)."""
+        for k in range(rounds(chunk, tid)):
+            n = tid + k * threads
+            occupancy = ti.cast(zero, dt)
+            free = ti.cast(1.0, dt)
+            rgb = ti.Vector([zero, zero, zero], dt=dt)
+            rgb_complement = ti.Vector([zero, zero, zero], dt=dt)
+            if mget(mem, blk, plan.valid + n) > 0.0:
+                pre = mget(mem, blk, mlps[0].rows[-1].offset + n)
+                occupancy = sigmoid(pre)
+                free = sigmoid(-pre)
+                for a in ti.static(range(3)):
+                    pre_c = mget(mem, blk, mlps[1].rows[-1].offset + 3 * n + a)
+                    rgb[a] = sigmoid(pre_c)
+                    rgb_complement[a] = sigmoid(-pre_c)
+            mset(mem, blk, plan.field + 8 * n, occupancy)
+            mset(mem, blk, plan.field + 8 * n + 4, free)
+            for a in ti.static(range(3)):
+                mset(mem, blk, plan.field + 8 * n + 1 + a, rgb[a])
+                mset(mem, blk, plan.field + 8 * n + 5 + a, rgb_complement[a])
+
+    @ti.func
+    def composite_chunk(mem: ti.template(), blk, tid, io: ti.template(), b, c, rays, color_weight,
+                        mask_weight, variance_epsilon):
+        """Per ray: occupancy compositing, losses, and dL/d(pre-activation) of every sample's
+        occupancy and rgb over the output pre-activations."""
+        geometry_out = ti.static(mlps[0].rows[-1].offset)
+        color_out = ti.static(mlps[1].rows[-1].offset)
+        for k in range(rounds(chunk_rays, tid)):
+            q = tid + k * threads
+            r = c * chunk_rays + q
+            first = q * num_samples
+            weight_r = ti.cast(zero, dt)
+            if r < rays:
+                weight_r = io.ray_weight[b, r]
+            if weight_r > 0.0:
+                scale = weight_r / io.object_weight[b]
+                o = ti.Vector([zero] * num_samples, dt=dt)
+                free = ti.Vector([zero] * num_samples, dt=dt)
+                ts = ti.Vector([zero] * num_samples, dt=dt)
+                cs = ti.Matrix([[zero] * 3 for _ in range(num_samples)], dt=dt)
+                for s in ti.static(range(num_samples)):
+                    field = plan.field + 8 * (first + s)
+                    o[s] = mget(mem, blk, field)
+                    free[s] = mget(mem, blk, field + 4)
+                    for a in ti.static(range(3)):
+                        cs[s, a] = mget(mem, blk, field + 1 + a)
+                    ts[s] = mget(mem, blk, plan.t + first + s)
+                color_r, depth_r, mask_r, variance_r, transmittance = rays_.composite(o, free, cs, ts)
+                loss_depth, loss_color, loss_mask, g_depth, g_color, g_mask = rays_.ray_losses(
+                    color_r, depth_r, mask_r, variance_r,
+                    ti.Vector([io.target_rgb[b, r, a] for a in ti.static(range(3))]), io.target_depth[b, r],
+                    io.target_mask[b, r], scale, color_weight, mask_weight, variance_epsilon)
+                # per ray, summed by one thread later: f32 atomics on Taichi shared arrays are unreliable
+                mset(mem, blk, plan.ray_terms + 4 * q, scale * loss_depth)
+                mset(mem, blk, plan.ray_terms + 4 * q + 1, scale * loss_color)
+                mset(mem, blk, plan.ray_terms + 4 * q + 2, scale * loss_mask)
+                mset(mem, blk, plan.ray_terms + 4 * q + 3, scale * (loss_depth + color_weight * loss_color
+                                                                    + mask_weight * loss_mask))
+                d_occupancy, d_rgb = rays_.sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask)
+                for s in ti.static(range(num_samples)):
+                    # through the output sigmoids; o = 0 outside the cube, so these vanish there
+                    mset(mem, blk, geometry_out + first + s, d_occupancy[s] * o[s] * free[s])
+                    for a in ti.static(range(3)):
+                        mset(mem, blk, color_out + 3 * (first + s) + a,
+                             d_rgb[s, a] * cs[s, a] * mget(mem, blk, plan.field + 8 * (first + s) + 5 + a))
+                rays_.store_ray(io.ray_out, b, r, color_r, depth_r, mask_r, variance_r,
+                                loss_depth + color_weight * loss_color + mask_weight * loss_mask)
+            else:
+                if r < rays:
+                    rays_.clear_ray(io.ray_out, b, r)
+                for f in ti.static(range(4)):
+                    mset(mem, blk, plan.ray_terms + 4 * q + f, 0.0)
+                for s in ti.static(range(num_samples)):
+                    mset(mem, blk, geometry_out + first + s, 0.0)
+                    for a in ti.static(range(3)):
+                        mset(mem, blk, color_out + 3 * (first + s) + a, 0.0)
+
+    @ti.func
+    def grid_chunk(mem: ti.template(), blk, tid, io: ti.template(), slot):
+        """Per valid sample: embedding gradients (left in the embedding rows) into both encodings."""
+        for k in range(rounds(chunk, tid)):
+            n = tid + k * threads
+            if mget(mem, blk, plan.valid + n) > 0.0:
+                x = ti.Vector([mget(mem, blk, plan.x + 3 * n + a) for a in ti.static(range(3))], dt=dt)
+                for m in ti.static(range(2)):
+                    rows = ti.static(mlps[m].rows[0])
+                    d_emb = ti.Vector([mget(mem, blk, rows.offset + n * rows.stride + q)
+                                       for q in ti.static(range(width))], dt=dt)
+                    encodings[m].backward(mem, blk, io.grad_grids[m], slot, x, d_emb)
+
+    @ti.func
+    def run_phase(phase: ti.template(), mem: ti.template(), blk, tid, io: ti.template(), b, slot, c, rays,
+                  color_weight, mask_weight, variance_epsilon):
+        kind, step = ti.static(phase)
+        if ti.static(kind == "embed"):
+            embed_chunk(mem, blk, tid, io, b, slot, c, rays)
+        if ti.static(kind == "forward"):
+            for m in ti.static(range(2)):
+                if ti.static(step < len(mlps[m].layers)):
+                    products.forward(mem, blk, tid, mlps[m], step)
+        if ti.static(kind == "field"):
+            field_chunk(mem, blk, tid)
+        if ti.static(kind == "composite"):
+            composite_chunk(mem, blk, tid, io, b, c, rays, color_weight, mask_weight, variance_epsilon)
+        if ti.static(kind == "reduce" and step == 0):
+            if tid == 0:
+                for q in range(chunk_rays):
+                    for f in ti.static(range(4)):
+                        mset(mem, blk, plan.terms + f,
+                             mget(mem, blk, plan.terms + f) + mget(mem, blk, plan.ray_terms + 4 * q + f))
+        if ti.static(kind in ("reduce", "backward")):
+            for m in ti.static(range(2)):
+                layer = ti.static(len(mlps[m].layers) - 1 - step)
+                if ti.static(layer >= 0 and kind == "reduce"):
+                    products.reduce(mem, blk, tid, mlps[m], layer)
+                if ti.static(layer >= 0 and kind == "backward"):
+                    products.backward(mem, blk, tid, mlps[m], layer)
+        if ti.static(kind == "grid"):
+            grid_chunk(mem, blk, tid, io, slot)
+
+    @ti.func
+    def train_block(mem: ti.template(), blk, tid, io: ti.template(), b, p, blocks_per_object, rays,
+                    color_weight, mask_weight, variance_epsilon):
+        """Block p of object b: chunks p, p + blocks_per_object, ... Threads meet at a barrier
+        after each phase on CUDA; on the CPU (tid < 0) each phase runs thread after thread."""
+        slot = io.slots[b]
+        chunks = (rays + chunk_rays - 1) // chunk_rays
+        if ti.static(shared):
+            block_setup(mem, blk, tid, io, slot)
+            ti.simt.block.sync()
+        else:
+            for thread in range(threads):
+                block_setup(mem, blk, thread, io, slot)
+        for k in range((chunks - p + blocks_per_object - 1) // blocks_per_object):
+            c = p + k * blocks_per_object
+            for phase in ti.static(phases):
+                if ti.static(shared):
+                    run_phase(phase, mem, blk, tid, io, b, slot, c, rays, color_weight, mask_weight,
+                              variance_epsilon)
+                    ti.simt.block.sync()
+                else:
+                    for thread in range(threads):
+                        run_phase(phase, mem, blk, thread, io, b, slot, c, rays, color_weight, mask_weight,
+                                  variance_epsilon)
+        if ti.static(shared):
+            block_flush(mem, blk, tid, io, b, slot)
+            ti.simt.block.sync()  # a grid-stride loop may hand this block its next (object, block)
+        else:
+            for thread in range(threads):
+                block_flush(mem, blk, thread, io, b, slot)
+
+    @ti.kernel
+    def train_fused(grid_shape: arr2, grid_color: arr2, mlp_geometry: arr2, mlp_color: arr2, world_to_cube: arr3,
+                    grad_grid_shape: arr2, grad_grid_color: arr2, grad_mlp_geometry: arr2, grad_mlp_color: arr2,
+                    slots: idx1, ray_origin: arr3, ray_dir: arr3, sample_t: arr3, target_rgb: arr3,
+                    target_depth: arr2, target_mask: arr2, ray_weight: arr2,
+                    terms: arr2, object_weight: arr1, ray_out: arr3, block_memory: arr2,
+                    color_weight: dt, mask_weight: dt, variance_epsilon: dt, zero_grads: ti.i32,
+                    blocks_per_object: ti.i32):
+        batch = sample_t.shape[0]
+        rays = sample_t.shape[1]
+        rays_.begin_step(grad_grid_shape, grad_grid_color, grad_mlp_geometry, grad_mlp_color, terms, object_weight,
+                         ray_weight, zero_grads)
+        io = ti.static(_TrainArrays(
+            grids=(grid_shape, grid_color), mlps=(mlp_geometry, mlp_color), world_to_cube=world_to_cube,
+            grad_grids=(grad_grid_shape, grad_grid_color), grad_mlps=(grad_mlp_geometry, grad_mlp_color),
+            slots=slots, ray_origin=ray_origin, ray_dir=ray_dir, sample_t=sample_t, target_rgb=target_rgb,
+            target_depth=target_depth, target_mask=target_mask, ray_weight=ray_weight, terms=terms,
+            object_weight=object_weight, ray_out=ray_out))
+        if ti.static(shared):
+            ti.loop_config(block_dim=threads)
+            for b, p, tid in ti.ndrange(batch, blocks_per_object, threads):
+                mem = ti.simt.block.SharedArray((plan.size,), dt)
+                train_block(mem, 0, tid, io, b, p, blocks_per_object, rays, color_weight, mask_weight,
+                            variance_epsilon)
+        else:
+            for b, p in ti.ndrange(batch, blocks_per_object):
+                train_block(block_memory, b * blocks_per_object + p, -1, io, b, p, blocks_per_object, rays,
+                            color_weight, mask_weight, variance_epsilon)
+
+    return train_fused
