@@ -1,11 +1,19 @@
-"""Shared inputs of the neural-field kernel tests (not a test module): random batches with
-rotated, non-uniformly scaled boxes, plus rays whose samples sit exactly on box faces."""
+"""Shared specs, build options and inputs of the neural-field kernel tests (not a test module):
+random batches with rotated, non-uniformly scaled boxes, plus rays whose samples sit exactly on box
+faces.
+
+Compiling kernels is most of these tests' time (a fused training pass takes minutes cold on 2
+cores). `build_kernels` caches every kernel set for the whole process, and each kernel on what it
+depends on, so tests share compiles by using these specs and option sets: every distinct
+(spec, dtype, options) compiles once per session. Add an option set only for an option whose code
+a test must exercise."""
 import os
 
 import numpy as np
 import taichi as ti
 
 from kernels.host import synthetic_batch
+from kernels.host.losses import LossConfig
 from kernels.spec import ModelSpec
 from kernels.taichi import runtime
 
@@ -16,6 +24,19 @@ runtime.init(os.environ.get("PRIORMAP_TEST_BACKEND", "cpu"))
 from kernels.taichi.field import as_ndarray  # noqa: E402
 
 SPEC = ModelSpec()
+"""The paper's object model (also the mapper's: engine tests share its compiles)."""
+FREQUENCY_SPEC = ModelSpec(encoding="frequency", frequencies=3, geometry_hidden=(16, 16), color_hidden=(12,))
+"""Small frequency model with every code path of the MLP loops: fan-in 21 (> 4, runtime loop),
+hidden widths divisible by the 4-output block, and a colour MLP of one hidden layer."""
+CONFIG = LossConfig()
+
+STAGED_VARIANT = {"fused_training": False, "feature_major": False, "interleaved_reduction": True,
+                  "reduction_tile": 1000, "mlp_block": 16}
+"""The staged pass with every non-default option at once: sample-major scratch, the CUDA reduction
+order (interleaved tiles, a tile size that does not divide the samples) and 16-wide MLP blocks."""
+FUSED_VARIANT = {"fused_training": True, "block_threads": 32, "block_rays": 3}
+"""The fused pass with blocks of fewer threads than samples (several samples per thread), a partial
+last pass and several tiles per thread."""
 RAY_NAMES = ("ray_origin", "ray_dir", "sample_t", "target_rgb", "target_depth", "target_mask", "ray_weight")
 PARAM_ORDER = ("grid_shape", "grid_color", "mlp_geometry", "mlp_color", "world_to_cube")
 GRAD_ORDER = ("grid_shape", "grid_color", "mlp_geometry", "mlp_color")

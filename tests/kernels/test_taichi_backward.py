@@ -5,14 +5,11 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from neural_field_cases import (GRAD_ORDER, PARAM_ORDER, SPEC, make_case, relative_error, rounded, run_train_step,
-                                upload)
+from neural_field_cases import (CONFIG, FUSED_VARIANT, GRAD_ORDER, PARAM_ORDER, SPEC, STAGED_VARIANT, make_case,
+                                relative_error, rounded, run_train_step, upload)
 from kernels.reference import encoding, training
-from kernels.reference.losses import LossConfig
 from kernels.spec import mlp_layer_offsets
 from kernels.taichi.field import as_ndarray, build_kernels
-
-CONFIG = LossConfig()
 
 
 def total_loss(params, slots, rays, frozen_sigma):
@@ -88,16 +85,12 @@ def test_depth_normaliser_is_a_stop_gradient():
 @pytest.mark.parametrize("dtype,tolerance,options", [
     pytest.param(ti.f64, 1e-5, {}, id="f64-default"),
     pytest.param(ti.f32, 1e-3, {}, id="f32-default"),
-    # the staged pass (the CUDA default) with both scratch layouts and the CUDA reduction order
+    # the staged pass (the CUDA default), then with both scratch layouts, the CUDA reduction order
+    # and 16-wide MLP blocks (one option set: each option changes separate code)
     pytest.param(ti.f64, 1e-5, {"fused_training": False}, id="f64-staged"),
     pytest.param(ti.f32, 1e-3, {"fused_training": False}, id="f32-staged"),
-    pytest.param(ti.f64, 1e-5, {"fused_training": False, "feature_major": False, "interleaved_reduction": True,
-                                "reduction_tile": 1000}, id="f64-staged-sample-major-interleaved"),
-    pytest.param(ti.f64, 1e-5, {"fused_training": False, "mlp_block": 16}, id="f64-staged-mlp-block-16"),
-    # the fused pass with blocks of fewer threads than samples (several samples per thread), a
-    # partial last pass and several tiles per thread
-    pytest.param(ti.f64, 1e-5, {"fused_training": True, "block_threads": 32, "block_rays": 3},
-                 id="f64-fused-32-threads-3-rays")])
+    pytest.param(ti.f64, 1e-5, STAGED_VARIANT, id="f64-staged-sample-major-interleaved-mlp-block-16"),
+    pytest.param(ti.f64, 1e-5, FUSED_VARIANT, id="f64-fused-32-threads-3-rays")])
 def test_taichi_gradients_match_reference(dtype, tolerance, options):
     # 2800 samples per object: several reduction tiles (staged) or block passes (fused), the last
     # one partial, are summed

@@ -6,19 +6,16 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from neural_field_cases import GRAD_ORDER, PARAM_ORDER, relative_error, rounded, run_train_step, upload
+from neural_field_cases import (CONFIG, FREQUENCY_SPEC, GRAD_ORDER, PARAM_ORDER, relative_error, rounded,
+                                run_train_step, upload)
 from kernels.host import synthetic_batch
 from kernels.reference import encoding, training
-from kernels.reference.losses import LossConfig
 from kernels.spec import ModelSpec, mlp_layer_offsets
 from kernels.taichi.field import as_ndarray, build_kernels
 from kernels.taichi.params import FROZEN_GRIDS, FROZEN_MLPS, ObjectModels
 from kernels.taichi.resample import resample_grids
 
-# Small but with every code path of the MLP loops: fan-in 21 (> 4, runtime loop), hidden widths
-# divisible by the 4-output block, and a colour MLP of one hidden layer.
-SPEC = ModelSpec(encoding="frequency", frequencies=3, geometry_hidden=(16, 16), color_hidden=(12,))
-CONFIG = LossConfig()
+SPEC = FREQUENCY_SPEC
 
 
 def make_case(seed: int, capacity: int, slots, rays: int):

@@ -1,4 +1,5 @@
-"""The small ti.funcs every pass of the neural-field kernels uses, built once per float type."""
+"""The small ti.funcs every pass of the neural-field kernels uses, built once per float type, and
+the kernels' argument types."""
 import functools
 import typing
 
@@ -11,6 +12,20 @@ class PointFuncs(typing.NamedTuple):
     inside: typing.Callable
     """(x) -> whether x lies in the closed unit cube (points outside have occupancy 0)."""
     sigmoid: typing.Callable
+
+
+class ArrayTypes(typing.NamedTuple):
+    """Kernel argument annotations: float ndarrays of 1-3 dims in the kernel set's type, int32 indices."""
+
+    arr1: typing.Any
+    arr2: typing.Any
+    arr3: typing.Any
+    idx1: typing.Any
+
+
+def array_types(dt) -> ArrayTypes:
+    return ArrayTypes(ti.types.ndarray(dtype=dt, ndim=1), ti.types.ndarray(dtype=dt, ndim=2),
+                      ti.types.ndarray(dtype=dt, ndim=3), ti.types.ndarray(dtype=ti.i32, ndim=1))
 
 
 @functools.lru_cache(maxsize=None)

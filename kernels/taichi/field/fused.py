@@ -31,7 +31,7 @@ import taichi as ti
 from kernels.spec import ModelSpec
 from kernels.taichi.field.block import block_memory
 from kernels.taichi.field.block_mlp import MlpPlan, block_products
-from kernels.taichi.field.common import point_funcs
+from kernels.taichi.field.common import array_types, point_funcs
 from kernels.taichi.field.compositing import compositing
 from kernels.taichi.field.encodings import build_encoding
 from kernels.taichi.field.scratch import Buffers
@@ -143,10 +143,7 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
     encodings = tuple(encoding.block(memory, offset) for offset in plan.encodings)  # shape, colour grid
     to_cube, inside, sigmoid = point_funcs(dt)
     rays_ = compositing(dt, num_samples)
-    arr1 = ti.types.ndarray(dtype=dt, ndim=1)
-    arr2 = ti.types.ndarray(dtype=dt, ndim=2)
-    arr3 = ti.types.ndarray(dtype=dt, ndim=3)
-    idx1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    arr1, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
     depth = max(len(mlp.layers) for mlp in mlps)
     # one chunk's steps, a barrier after each; step k of the backward is layer (layers - 1 - k)

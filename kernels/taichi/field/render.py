@@ -10,7 +10,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.spec import ModelSpec
-from kernels.taichi.field.common import point_funcs
+from kernels.taichi.field.common import array_types, point_funcs
 from kernels.taichi.field.encodings import build_encoding
 from kernels.taichi.field.mlp import MlpLayout, sample_mlp
 from kernels.taichi.field.scratch import scratch_access
@@ -53,9 +53,7 @@ def render_kernel(spec: ModelSpec, dt, render_samples: int, feature_major: bool,
     NeuralFieldKernels.render)."""
     field_at = _field_at(spec, dt, feature_major, mlp_block)
     to_cube, inside, _ = point_funcs(dt)
-    arr2 = ti.types.ndarray(dtype=dt, ndim=2)
-    arr3 = ti.types.ndarray(dtype=dt, ndim=3)
-    idx1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    _, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
 
     @ti.kernel
@@ -114,10 +112,7 @@ def query_kernel(spec: ModelSpec, dt, feature_major: bool, mlp_block: int):
     act_c, with_color: template): the field at points (see NeuralFieldKernels.query)."""
     field_at = _field_at(spec, dt, feature_major, mlp_block)
     to_cube, inside, _ = point_funcs(dt)
-    arr1 = ti.types.ndarray(dtype=dt, ndim=1)
-    arr2 = ti.types.ndarray(dtype=dt, ndim=2)
-    arr3 = ti.types.ndarray(dtype=dt, ndim=3)
-    idx1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    arr1, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
 
     @ti.kernel
@@ -146,8 +141,7 @@ def embed_kernel(spec: ModelSpec, dt):
     """Kernel (grid, points, object_index, out): the embedding of cube points (a test hook)."""
     width = spec.embedding_width
     encoding = build_encoding(spec, dt)
-    arr2 = ti.types.ndarray(dtype=dt, ndim=2)
-    idx1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    _, arr2, _, idx1 = array_types(dt)
 
     @ti.kernel
     def embed(grid: arr2, points: arr2, object_index: idx1, out: arr2):
@@ -163,7 +157,7 @@ def embed_kernel(spec: ModelSpec, dt):
 @functools.lru_cache(maxsize=None)
 def zero_kernel(dt):
     """Kernel (a): zero a 2-D array."""
-    arr2 = ti.types.ndarray(dtype=dt, ndim=2)
+    arr2 = array_types(dt).arr2
 
     @ti.kernel
     def zero2d(a: arr2):

@@ -19,7 +19,7 @@ import typing
 import taichi as ti
 
 from kernels.spec import ModelSpec
-from kernels.taichi.field.common import point_funcs
+from kernels.taichi.field.common import array_types, point_funcs
 from kernels.taichi.field.compositing import compositing
 from kernels.taichi.field.encodings import build_encoding
 from kernels.taichi.field.mlp import MlpLayout, sample_mlp, weight_gradient_reduction
@@ -79,10 +79,7 @@ def _build(spec: ModelSpec, dt, options: StagedOptions, geometry: MlpLayout, col
     reduce_weight_gradients = weight_gradient_reduction(dt, options.feature_major, options.reduction_tile,
                                                         options.interleaved_reduction, REGISTER_BLOCK)
     rays_ = compositing(dt, num_samples)
-    arr1 = ti.types.ndarray(dtype=dt, ndim=1)
-    arr2 = ti.types.ndarray(dtype=dt, ndim=2)
-    arr3 = ti.types.ndarray(dtype=dt, ndim=3)
-    idx1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    arr1, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
 
     @ti.kernel

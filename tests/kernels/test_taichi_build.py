@@ -1,0 +1,45 @@
+"""The kernel-set cache of build_kernels: each kernel is built (and so compiled) once per what it
+depends on; a render option never rebuilds a training pass. Uses the kernel sets other tests
+compile anyway, so it adds no compile of its own."""
+import numpy as np
+import taichi as ti
+
+from neural_field_cases import CONFIG, SPEC, make_case, run_train_step
+from kernels import spec as spec_module
+from kernels.taichi.field import build_kernels
+from kernels.taichi.field.encodings import ENCODINGS
+
+
+def materialised(kernel) -> int:
+    """Compiled instances of a Taichi kernel (one per distinct template arguments)."""
+    return len(kernel._primal.compiled_kernels)
+
+
+def test_render_option_shares_the_training_kernel():
+    default = build_kernels(SPEC, ti.f64)
+    coarse = build_kernels(SPEC, ti.f64, render_samples=7)
+    assert coarse is not default and coarse.render_samples == 7
+    assert coarse.training is default.training and coarse.training.kernel is default.training.kernel
+    assert coarse.query_kernel is default.query_kernel and coarse.embed_kernel is default.embed_kernel
+    assert coarse.render_kernel is not default.render_kernel
+    params, slots, rays = make_case(seed=31, capacity=2, slots=[1, 0], rays=8, faces=False)
+    first, _, _, _ = run_train_step(default, params, slots, rays, CONFIG)
+    second, _, _, _ = run_train_step(coarse, params, slots, rays, CONFIG)
+    np.testing.assert_array_equal(first, second)
+    assert materialised(default.training.kernel) == 1  # both sets launched it; it compiled once
+
+
+def test_pass_options_key_only_their_pass():
+    fused = build_kernels(SPEC, ti.f64, fused_training=True)
+    # reduction_tile is a staged-pass option: the fused pass is shared
+    assert build_kernels(SPEC, ti.f64, fused_training=True, reduction_tile=1000).training is fused.training
+    staged = build_kernels(SPEC, ti.f64, fused_training=False)
+    assert staged.training is not fused.training and not staged.training.fused
+    # block_threads is a fused-pass option: the staged pass, render and query are shared
+    other = build_kernels(SPEC, ti.f64, fused_training=False, block_threads=32)
+    assert other.training is staged.training and other.render_kernel is staged.render_kernel
+    assert build_kernels(SPEC, ti.f64, fused_training=False, mlp_block=16).training is not staged.training
+
+
+def test_every_encoding_of_the_spec_has_kernels():
+    assert sorted(ENCODINGS) == sorted(spec_module.ENCODINGS)
