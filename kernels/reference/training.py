@@ -1,7 +1,7 @@
 """Float64 reference of one training step's loss and gradients, and of render-only and point queries.
 
-This is the specification of `kernels/taichi/model.py`. Arrays follow the kernels' layout
-(K objects, R rays per object, S samples per ray): params `grid_shape/grid_color [K, G]`,
+This is the specification of `kernels/taichi/field/` (`build_kernels`). Arrays follow the kernels'
+layout (K objects, R rays per object, S samples per ray): params `grid_shape/grid_color [K, G]`,
 `mlp_geometry [K, Pg]`, `mlp_color [K, Pc]`, `world_to_cube [K, 3, 4]`; rays `ray_origin,
 ray_dir [K, R, 3]`, `sample_t [K, R, S]`, `target_rgb [K, R, 3]`, `target_depth, target_mask,
 ray_weight [K, R]`. Sample positions are x = origin + t dir (dir unnormalised), then

@@ -1,1 +1,2 @@
-"""Differentiable Taichi kernels: grid encoding, MLPs, volume rendering, losses, AdamW, resampling."""
+"""Taichi kernels: the object models (`field/`: training step, render, queries), ray sampler, AdamW,
+grid resampling, the parameter container and the frame store; `runtime` initialises Taichi."""

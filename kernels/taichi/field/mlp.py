@@ -4,7 +4,7 @@ weight-gradient reduction per (object, tile of samples). (The fused pass's block
 `block_mlp`.) Flat parameter layout: `kernels.spec.mlp_layer_offsets`; float64 twin:
 `kernels.reference.mlp`.
 
-Measured (DESIGN facts): the 64-wide loops stay runtime loops (unrolling them cost ~90 s of cold
+Measured on the 2-core CPU: the 64-wide loops stay runtime loops (unrolling them cost ~90 s of cold
 compile and ran slower); only layers of fan-in or fan-out <= 4 and the register blocks are
 unrolled with ti.static.
 """
