@@ -10,8 +10,8 @@ from kernels.taichi.field import build_kernels
 from kernels.taichi.field.encodings import ENCODINGS
 
 
-def materialised(kernel) -> int:
-    """Compiled instances of a Taichi kernel (one per distinct template arguments)."""
+def compiled_instances(kernel) -> int:
+    """Compiled specialisations of a Taichi kernel (one per distinct argument signature)."""
     return len(kernel._primal.compiled_kernels)
 
 
@@ -26,7 +26,7 @@ def test_render_option_shares_the_training_kernel():
     first, _, _, _ = run_train_step(default, params, slots, rays, CONFIG)
     second, _, _, _ = run_train_step(coarse, params, slots, rays, CONFIG)
     np.testing.assert_array_equal(first, second)
-    assert materialised(default.training.kernel) == 1  # both sets launched it; it compiled once
+    assert compiled_instances(default.training.kernel) == 1  # both sets launched it; it compiled once
 
 
 def test_pass_options_key_only_their_pass():
