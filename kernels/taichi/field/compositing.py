@@ -58,15 +58,26 @@ def compositing(dt, num_samples: int) -> Compositing:
             ti.atomic_add(object_weight[b], ray_weight[b, r])
 
     @ti.func
-    def composite(o, free, cs, ts):
-        """(rgb, depth, mask, variance, transmittance [S]) of one ray from its samples' occupancy
-        o [S], 1 - o as `free` [S] (exact where o -> 1 in f32), rgb cs [S, 3] and depths ts [S]."""
+    def composite(samples: ti.template(), load: ti.template(), b, r):
+        """(rgb, depth, mask, variance) of one ray and its samples' (occupancy [S], 1 - occupancy [S],
+        rgb [S, 3], depth [S], transmittance [S]); `load(samples, b, r, s: template)` gives sample
+        s's (o, 1 - o, rgb [3], t) (1 - o as sigmoid(-pre): exact where o -> 1 in f32)."""
+        o = ti.Vector([zero] * num_samples, dt=dt)
         transmittance = ti.Vector([zero] * num_samples, dt=dt)
+        free = ti.Vector([zero] * num_samples, dt=dt)
+        ts = ti.Vector([zero] * num_samples, dt=dt)
+        cs = ti.Matrix([[zero] * 3 for _ in range(num_samples)], dt=dt)
         color_r = ti.Vector([zero, zero, zero], dt=dt)
         depth_r = ti.cast(zero, dt)
         mask_r = ti.cast(zero, dt)
         through = ti.cast(1.0, dt)
         for s in ti.static(range(num_samples)):
+            o_s, free_s, c_s, t_s = load(samples, b, r, s)
+            o[s] = o_s
+            free[s] = free_s
+            for a in ti.static(range(3)):
+                cs[s, a] = c_s[a]
+            ts[s] = t_s
             transmittance[s] = through
             w = o[s] * through
             for a in ti.static(range(3)):
@@ -77,21 +88,25 @@ def compositing(dt, num_samples: int) -> Compositing:
         variance_r = ti.cast(zero, dt)
         for s in ti.static(range(num_samples)):
             variance_r += o[s] * transmittance[s] * (ts[s] - depth_r) ** 2
-        return color_r, depth_r, mask_r, variance_r, transmittance
+        return color_r, depth_r, mask_r, variance_r, o, free, cs, ts, transmittance
 
     @ti.func
-    def ray_losses(color_r, depth_r, mask_r, variance_r, target_rgb, d_gt, m_gt, scale, color_weight,
+    def ray_losses(color_r, depth_r, mask_r, variance_r, targets: ti.template(), b, r, scale, color_weight,
                    mask_weight, variance_epsilon):
-        """(L_depth, L_col, L_mask, dL/dD, dL/dC [3], dL/dM) of one ray, the gradients of
-        scale * (L_depth + lambda_col L_col + lambda_mask L_mask); no depth term where d_gt = 0."""
+        """(L_depth, L_col, L_mask, dL/dD, dL/dC [3], dL/dM) of ray r of batch entry b against
+        targets = (target_rgb, target_depth, target_mask), the gradients of
+        scale * (L_depth + lambda_col L_col + lambda_mask L_mask); no depth term where depth is 0."""
+        target_rgb, target_depth, target_mask = ti.static(targets)
         sigma = ti.sqrt(variance_r + variance_epsilon)
+        m_gt = target_mask[b, r]
+        d_gt = target_depth[b, r]
         valid_depth = ti.cast(1.0 if d_gt > 0.0 else 0.0, dt)
         loss_depth = valid_depth * m_gt * ti.abs(d_gt - depth_r) / sigma
         g_depth = -valid_depth * m_gt * ti.math.sign(d_gt - depth_r) / sigma * scale
         loss_color = ti.cast(zero, dt)
         g_color = ti.Vector([zero, zero, zero], dt=dt)
         for a in ti.static(range(3)):
-            residual = target_rgb[a] - color_r[a]
+            residual = target_rgb[b, r, a] - color_r[a]
             loss_color += m_gt * ti.abs(residual)
             g_color[a] = -color_weight * m_gt * ti.math.sign(residual) * scale
         loss_mask = ti.abs(m_gt - mask_r)
@@ -99,22 +114,21 @@ def compositing(dt, num_samples: int) -> Compositing:
         return loss_depth, loss_color, loss_mask, g_depth, g_color, g_mask
 
     @ti.func
-    def sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask):
-        """(dL/do [S], dL/drgb [S, 3]) of every sample, in suffix form (no division by 1 - o):
-        dL/do_s = T_s (g_s - A_{s+1}), g_s = dL/dw_s, A_s = g_s o_s + (1 - o_s) A_{s+1}."""
-        d_occupancy = ti.Vector([zero] * num_samples, dt=dt)
-        d_rgb = ti.Matrix([[zero] * 3 for _ in range(num_samples)], dt=dt)
+    def sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask, out: ti.template(),
+                         store: ti.template(), b, r):
+        """dL/do and dL/drgb [3] of every sample, in suffix form (no division by 1 - o):
+        dL/do_s = T_s (g_s - A_{s+1}), g_s = dL/dw_s, A_s = g_s o_s + (1 - o_s) A_{s+1}; handed to
+        `store(out, b, r, s: template, dL/do_s, dL/drgb_s, o_s, 1 - o_s, rgb_s)`, last sample first."""
         suffix = ti.cast(zero, dt)
         for s_rev in ti.static(range(num_samples)):
             s = ti.static(num_samples - 1 - s_rev)
             g = g_depth * ts[s] + g_mask
             for a in ti.static(range(3)):
                 g += g_color[a] * cs[s, a]
-            d_occupancy[s] = transmittance[s] * (g - suffix)
-            for a in ti.static(range(3)):
-                d_rgb[s, a] = o[s] * transmittance[s] * g_color[a]
+            store(out, b, r, s, transmittance[s] * (g - suffix),
+                  ti.Vector([o[s] * transmittance[s] * g_color[a] for a in ti.static(range(3))], dt=dt),
+                  o[s], free[s], ti.Vector([cs[s, a] for a in ti.static(range(3))], dt=dt))
             suffix = g * o[s] + free[s] * suffix
-        return d_occupancy, d_rgb
 
     @ti.func
     def store_ray(ray_out: ti.template(), b, r, color_r, depth_r, mask_r, variance_r, loss):

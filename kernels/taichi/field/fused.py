@@ -224,6 +224,24 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
                 mset(mem, blk, plan.field + 8 * n + 5 + a, rgb_complement[a])
 
     @ti.func
+    def load_sample(mem: ti.template(), blk, q, s: ti.template()):
+        """(o, 1 - o, rgb, t) of sample s of the pass's ray q."""
+        field = plan.field + 8 * (q * num_samples + s)
+        return (mget(mem, blk, field), mget(mem, blk, field + 4),
+                ti.Vector([mget(mem, blk, field + 1 + a) for a in ti.static(range(3))], dt=dt),
+                mget(mem, blk, plan.t + q * num_samples + s))
+
+    @ti.func
+    def store_gradient(mem: ti.template(), blk, q, s: ti.template(), d_occupancy, d_rgb, o_s, free_s, c_s):
+        """dL/d(pre-activation) of sample s's occupancy and rgb, through the output sigmoids, over
+        the output rows (o = 0 outside the cube, so these vanish there)."""
+        first = q * num_samples
+        mset(mem, blk, mlps[0].rows[-1].offset + first + s, d_occupancy * o_s * free_s)
+        for a in ti.static(range(3)):
+            mset(mem, blk, mlps[1].rows[-1].offset + 3 * (first + s) + a,
+                 d_rgb[a] * c_s[a] * mget(mem, blk, plan.field + 8 * (first + s) + 5 + a))
+
+    @ti.func
     def composite_chunk(mem: ti.template(), blk, tid, io: ti.template(), b, c, rays, color_weight,
                         mask_weight, variance_epsilon):
         """Per ray: occupancy compositing, losses, and dL/d(pre-activation) of every sample's
@@ -239,35 +257,19 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
                 weight_r = io.ray_weight[b, r]
             if weight_r > 0.0:
                 scale = weight_r / io.object_weight[b]
-                o = ti.Vector([zero] * num_samples, dt=dt)
-                free = ti.Vector([zero] * num_samples, dt=dt)
-                ts = ti.Vector([zero] * num_samples, dt=dt)
-                cs = ti.Matrix([[zero] * 3 for _ in range(num_samples)], dt=dt)
-                for s in ti.static(range(num_samples)):
-                    field = plan.field + 8 * (first + s)
-                    o[s] = mget(mem, blk, field)
-                    free[s] = mget(mem, blk, field + 4)
-                    for a in ti.static(range(3)):
-                        cs[s, a] = mget(mem, blk, field + 1 + a)
-                    ts[s] = mget(mem, blk, plan.t + first + s)
-                color_r, depth_r, mask_r, variance_r, transmittance = rays_.composite(o, free, cs, ts)
+                color_r, depth_r, mask_r, variance_r, o, free, cs, ts, transmittance = rays_.composite(
+                    mem, load_sample, blk, q)
                 loss_depth, loss_color, loss_mask, g_depth, g_color, g_mask = rays_.ray_losses(
-                    color_r, depth_r, mask_r, variance_r,
-                    ti.Vector([io.target_rgb[b, r, a] for a in ti.static(range(3))]), io.target_depth[b, r],
-                    io.target_mask[b, r], scale, color_weight, mask_weight, variance_epsilon)
+                    color_r, depth_r, mask_r, variance_r, (io.target_rgb, io.target_depth, io.target_mask), b, r,
+                    scale, color_weight, mask_weight, variance_epsilon)
                 # per ray, summed by one thread later: f32 atomics on Taichi shared arrays are unreliable
                 mset(mem, blk, plan.ray_terms + 4 * q, scale * loss_depth)
                 mset(mem, blk, plan.ray_terms + 4 * q + 1, scale * loss_color)
                 mset(mem, blk, plan.ray_terms + 4 * q + 2, scale * loss_mask)
                 mset(mem, blk, plan.ray_terms + 4 * q + 3, scale * (loss_depth + color_weight * loss_color
                                                                     + mask_weight * loss_mask))
-                d_occupancy, d_rgb = rays_.sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask)
-                for s in ti.static(range(num_samples)):
-                    # through the output sigmoids; o = 0 outside the cube, so these vanish there
-                    mset(mem, blk, geometry_out + first + s, d_occupancy[s] * o[s] * free[s])
-                    for a in ti.static(range(3)):
-                        mset(mem, blk, color_out + 3 * (first + s) + a,
-                             d_rgb[s, a] * cs[s, a] * mget(mem, blk, plan.field + 8 * (first + s) + 5 + a))
+                rays_.sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask, mem, store_gradient,
+                                       blk, q)
                 rays_.store_ray(io.ray_out, b, r, color_r, depth_r, mask_r, variance_r,
                                 loss_depth + color_weight * loss_color + mask_weight * loss_mask)
             else:

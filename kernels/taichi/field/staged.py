@@ -82,6 +82,21 @@ def _build(spec: ModelSpec, dt, options: StagedOptions, geometry: MlpLayout, col
     arr1, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
 
+    @ti.func
+    def load_sample(samples: ti.template(), b, r, s: ti.template()):
+        """(o, 1 - o, rgb, t) of sample s of ray r from the forward's scratch (columns o, rgb, 1 - o, 1 - rgb)."""
+        sample_out, sample_t = ti.static(samples)
+        n = r * num_samples + s
+        return (sget(sample_out, b, n, 0), sget(sample_out, b, n, 4),
+                ti.Vector([sget(sample_out, b, n, 1 + a) for a in ti.static(range(3))], dt=dt), sample_t[b, r, s])
+
+    @ti.func
+    def store_gradient(sample_grad: ti.template(), b, r, s: ti.template(), d_occupancy, d_rgb, o_s, free_s, c_s):
+        n = r * num_samples + s
+        sset(sample_grad, b, n, 0, d_occupancy)
+        for a in ti.static(range(3)):
+            sset(sample_grad, b, n, 1 + a, d_rgb[a])
+
     @ti.kernel
     def train_staged(grid_shape: arr2, grid_color: arr2, mlp_geometry: arr2, mlp_color: arr2, world_to_cube: arr3,
                      grad_grid_shape: arr2, grad_grid_color: arr2, grad_mlp_geometry: arr2, grad_mlp_color: arr2,
@@ -129,32 +144,18 @@ def _build(spec: ModelSpec, dt, options: StagedOptions, geometry: MlpLayout, col
             weight_r = ray_weight[b, r]
             if weight_r > 0.0:
                 scale = weight_r / object_weight[b]
-                o = ti.Vector([zero] * num_samples, dt=dt)
-                free = ti.Vector([zero] * num_samples, dt=dt)
-                ts = ti.Vector([zero] * num_samples, dt=dt)
-                cs = ti.Matrix([[zero] * 3 for _ in range(num_samples)], dt=dt)
-                for s in ti.static(range(num_samples)):
-                    n = r * num_samples + s
-                    o[s] = sget(sample_out, b, n, 0)
-                    free[s] = sget(sample_out, b, n, 4)
-                    for a in ti.static(range(3)):
-                        cs[s, a] = sget(sample_out, b, n, 1 + a)
-                    ts[s] = sample_t[b, r, s]
-                color_r, depth_r, mask_r, variance_r, transmittance = rays_.composite(o, free, cs, ts)
+                color_r, depth_r, mask_r, variance_r, o, free, cs, ts, transmittance = rays_.composite(
+                    (sample_out, sample_t), load_sample, b, r)
                 loss_depth, loss_color, loss_mask, g_depth, g_color, g_mask = rays_.ray_losses(
-                    color_r, depth_r, mask_r, variance_r, ti.Vector([target_rgb[b, r, a] for a in ti.static(range(3))]),
-                    target_depth[b, r], target_mask[b, r], scale, color_weight, mask_weight, variance_epsilon)
+                    color_r, depth_r, mask_r, variance_r, (target_rgb, target_depth, target_mask), b, r, scale,
+                    color_weight, mask_weight, variance_epsilon)
                 ti.atomic_add(terms[b, 0], scale * loss_depth)
                 ti.atomic_add(terms[b, 1], scale * loss_color)
                 ti.atomic_add(terms[b, 2], scale * loss_mask)
                 ti.atomic_add(terms[b, 3], scale * (loss_depth + color_weight * loss_color
                                                     + mask_weight * loss_mask))
-                d_occupancy, d_rgb = rays_.sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask)
-                for s in ti.static(range(num_samples)):
-                    n = r * num_samples + s
-                    sset(sample_grad, b, n, 0, d_occupancy[s])
-                    for a in ti.static(range(3)):
-                        sset(sample_grad, b, n, 1 + a, d_rgb[s, a])
+                rays_.sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask, sample_grad,
+                                       store_gradient, b, r)
                 rays_.store_ray(ray_out, b, r, color_r, depth_r, mask_r, variance_r,
                                 loss_depth + color_weight * loss_color + mask_weight * loss_mask)
             else:
