@@ -6,6 +6,12 @@ per-object loss normaliser). Both training passes call these; float64 twins:
 w_s = o_s T_s with T_s = prod_{j<s} (1 - o_j); C = sum w c, D = sum w t, M = sum w,
 V = sum w (t - D)^2. Per ray L = L_depth + lambda_col L_col + lambda_mask L_mask, scaled by
 ray_weight / sum of the object's ray weights; sqrt(V + eps) is a stop-gradient constant.
+
+Each pass hands in how it reads a sample (`load`) and where a sample's gradients go (`store`);
+the shared loops call them where the passes used to read and write inline. Keep it that way: Taichi
+compiles the CPU kernels with fast math, and LLVM's reassociation orders a product's factors by
+where their loads sit, so moving a load changes results in the last bits (CPU runs are
+bit-reproducible, and stayed bit-identical through this split).
 """
 import functools
 import typing
