@@ -7,7 +7,8 @@ query and embed consume only this interface:
 
 * `embed(params: template, slot, x) -> ti.Vector[width]` (ti.func): the embedding;
 * `backward(grad: template, slot, x, d_emb)` (ti.func): adds d_emb . d embed / d params to row
-  `slot` of `grad` (atomics: many samples share parameters); a no-op when `trained` is False;
+  `slot` of `grad` (atomics: many samples share parameters); a no-op for parameters that are not
+  trained (the frequency encoding's fixed frame);
 * `block_scalars(threads)` and `block(memory, offset)`: the variant the fused pass runs inside one
   block (see `BlockEncoding`). The default takes no block memory and calls `embed`/`backward`;
   an encoding whose gradients should meet in block memory before one flush per block (the coarse
@@ -49,8 +50,6 @@ class Encoding:
 
     name = ""
     """The `ModelSpec.encoding` value this class implements."""
-    trained = True
-    """Whether the training passes write gradients to the encoding parameters."""
 
     def __init__(self, spec: ModelSpec, dt):
         self.spec, self.dt = spec, dt

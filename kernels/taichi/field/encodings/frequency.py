@@ -9,7 +9,6 @@ from kernels.taichi.field.encodings.base import Encoding
 
 class FrequencyEncoding(Encoding):
     name = "frequency"
-    trained = False
 
     def __init__(self, spec: ModelSpec, dt):
         super().__init__(spec, dt)

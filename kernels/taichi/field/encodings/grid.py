@@ -11,7 +11,6 @@ class GridEncoding(Encoding):
     a point reads the 8 corners of its cell on every level (corner c = bits (x, y, z) of c)."""
 
     name = "grid"
-    trained = True
 
     def __init__(self, spec: ModelSpec, dt):
         super().__init__(spec, dt)
