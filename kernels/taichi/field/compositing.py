@@ -97,11 +97,13 @@ def compositing(dt, num_samples: int) -> Compositing:
         return color_r, depth_r, mask_r, variance_r, o, free, cs, ts, transmittance
 
     @ti.func
-    def ray_losses(color_r, depth_r, mask_r, variance_r, targets: ti.template(), b, r, scale, color_weight,
-                   mask_weight, variance_epsilon):
+    def ray_losses(color_r, depth_r, mask_r, variance_r, targets: ti.template(), b, r, scale,
+                   color_weight: ti.template(), mask_weight: ti.template(), variance_epsilon: ti.template()):
         """(L_depth, L_col, L_mask, dL/dD, dL/dC [3], dL/dM) of ray r of batch entry b against
         targets = (target_rgb, target_depth, target_mask), the gradients of
-        scale * (L_depth + lambda_col L_col + lambda_mask L_mask); no depth term where depth is 0."""
+        scale * (L_depth + lambda_col L_col + lambda_mask L_mask); no depth term where depth is 0.
+        (The weights are templates so that a kernel argument is read where it is used, as the
+        passes read it before the split: see the module docstring.)"""
         target_rgb, target_depth, target_mask = ti.static(targets)
         sigma = ti.sqrt(variance_r + variance_epsilon)
         m_gt = target_mask[b, r]
@@ -137,13 +139,15 @@ def compositing(dt, num_samples: int) -> Compositing:
             suffix = g * o[s] + free[s] * suffix
 
     @ti.func
-    def store_ray(ray_out: ti.template(), b, r, color_r, depth_r, mask_r, variance_r, loss):
+    def store_ray(ray_out: ti.template(), b, r, color_r, depth_r, mask_r, variance_r, loss_depth, loss_color,
+                  loss_mask, color_weight: ti.template(), mask_weight: ti.template()):
+        """The ray's renders and its loss L_depth + lambda_col L_col + lambda_mask L_mask (unweighted)."""
         for a in ti.static(range(3)):
             ray_out[b, r, a] = color_r[a]
         ray_out[b, r, 3] = depth_r
         ray_out[b, r, 4] = mask_r
         ray_out[b, r, 5] = variance_r
-        ray_out[b, r, 6] = loss
+        ray_out[b, r, 6] = loss_depth + color_weight * loss_color + mask_weight * loss_mask
 
     @ti.func
     def clear_ray(ray_out: ti.template(), b, r):

@@ -270,8 +270,8 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
                                                                     + mask_weight * loss_mask))
                 rays_.sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask, mem, store_gradient,
                                        blk, q)
-                rays_.store_ray(io.ray_out, b, r, color_r, depth_r, mask_r, variance_r,
-                                loss_depth + color_weight * loss_color + mask_weight * loss_mask)
+                rays_.store_ray(io.ray_out, b, r, color_r, depth_r, mask_r, variance_r, loss_depth, loss_color,
+                                loss_mask, color_weight, mask_weight)
             else:
                 if r < rays:
                     rays_.clear_ray(io.ray_out, b, r)

@@ -156,8 +156,8 @@ def _build(spec: ModelSpec, dt, options: StagedOptions, geometry: MlpLayout, col
                                                     + mask_weight * loss_mask))
                 rays_.sample_gradients(o, free, cs, ts, transmittance, g_depth, g_color, g_mask, sample_grad,
                                        store_gradient, b, r)
-                rays_.store_ray(ray_out, b, r, color_r, depth_r, mask_r, variance_r,
-                                loss_depth + color_weight * loss_color + mask_weight * loss_mask)
+                rays_.store_ray(ray_out, b, r, color_r, depth_r, mask_r, variance_r, loss_depth, loss_color, loss_mask,
+                                color_weight, mask_weight)
             else:
                 rays_.clear_ray(ray_out, b, r)
                 for s in ti.static(range(num_samples)):
