@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from kernels.spec import ModelSpec
+from kernels.host.losses import LossConfig as KernelLossWeights
+from kernels.host.pointcloud import ObjectCloudConfig
 
 
 @dataclasses.dataclass
@@ -86,9 +88,6 @@ class LossConfig:
 
     def kernel(self):
         """These weights as the training kernels' runtime loss arguments."""
-        # Function-local: the kernel packages load Taichi/Warp, which reading a config must not.
-        from kernels.reference.losses import LossConfig as KernelLossWeights  # the kernels helper moves it
-
         return KernelLossWeights(color_weight=self.color_weight, mask_weight=self.mask_weight,
                                  depth_variance_epsilon=self.depth_variance_eps_m2)
 
@@ -157,8 +156,6 @@ class ObjectConfig:
 
     def cloud(self):
         """Settings of the objects' voxel clouds and boxes (kernels.warp.pointcloud)."""
-        from kernels.reference.pointcloud import ObjectCloudConfig  # function-local: see LossConfig.kernel
-
         return ObjectCloudConfig(voxel_size=self.voxel_size_m, max_voxels=self.cloud_max_voxels,
                                  min_mask_pixels=self.min_mask_pixels, edge_window=self.cloud_edge_window_px,
                                  edge_jump=self.cloud_edge_jump_m, min_frames=self.cloud_min_frames,

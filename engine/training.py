@@ -16,33 +16,33 @@ import dataclasses
 from typing import Mapping
 
 import numpy as np
-import taichi as ti
 
 from kernels.spec import ModelSpec
+from kernels.taichi import runtime
 from kernels.taichi.adamw import adamw_step
-from kernels.taichi.neural_field import build_kernels
+from kernels.taichi.field import build_kernels
 from kernels.taichi.params import ObjectModels
 from kernels.taichi.sampler import RayBatch, build_sampler
 
-KERNEL_DTYPES = {"f32": ti.f32, "f64": ti.f64}
-"""Kernel float type of each `MapperConfig.dtype` name."""
+KERNEL_DTYPES = ("f32", "f64")
+"""The `MapperConfig.dtype` names the training kernels take."""
 
 
 def kernel_dtype(name: str):
     """The kernels' float type called `name` ('f32' or 'f64')."""
     if name not in KERNEL_DTYPES:
         raise ValueError(f"dtype must be one of {', '.join(KERNEL_DTYPES)}, got {name!r}")
-    return KERNEL_DTYPES[name]
+    return runtime.dtype(name)
 
 
 def sync() -> None:
     """Wait for every queued kernel launch (wall-clock timings of a phase)."""
-    ti.sync()
+    runtime.sync()
 
 
 def print_kernel_profile() -> None:
     """Print Taichi's per-kernel launch counts and times (runtime initialised with its profiler on)."""
-    ti.profiler.print_kernel_profiler_info("count")
+    runtime.print_kernel_profile()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,13 +117,13 @@ class ModelGroup:
         """
         slots = np.asarray(slots, np.int32)
         models = self.models
-        slots_device = models.upload_cached("step_slots", slots, ti.i32)
+        slots_device = models.upload_cached("step_slots", slots, "i32")
         active = np.zeros(models.capacity, np.int32)
         if draw is not None:
             if rays is not None:
                 raise ValueError("ModelGroup.step: give either a ray draw or rays, not both")
             rays = self.batch(len(slots)).arrays()
-            ids_device = models.upload_cached("step_ids", np.asarray(ids, np.int32), ti.i32)
+            ids_device = models.upload_cached("step_ids", np.asarray(ids, np.int32), "i32")
             fx, fy, cx, cy = draw.intrinsics
             self.sampler(*draw.frames, draw.keyframe_slots, draw.keyframe_boxes, ids_device, slots_device,
                          models.world_to_cube, fx, fy, cx, cy, draw.surface_sigma_m, draw.seed & 0xFFFFFFFF,
@@ -137,5 +137,5 @@ class ModelGroup:
             models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color, models.world_to_cube,
             models.grad_grid_shape, models.grad_grid_color, models.grad_mlp_geometry, models.grad_mlp_color,
             slots_device, *rays, config=loss)
-        adamw_step(models, models.upload_cached("step_active", active, ti.i32), optimiser)
+        adamw_step(models, models.upload_cached("step_active", active, "i32"), optimiser)
         return StepLosses(ids, terms)

@@ -39,22 +39,7 @@ ALLOWED = {
 EVALUATION_MUST_NOT_IMPORT = ("engine.mapper", "engine.run", "engine.training", "engine.methods",
                               "engine.baselines", "engine.priors", "engine.benchmarks", "engine.cli")
 
-KNOWN_VIOLATIONS = {
-    # --- being fixed by the "kernels" helper (items 1, 4): production code importing the twins ---
-    ("engine.config", "kernels.reference.losses"),  # LossConfig.kernel(): the kernels' loss weights
-    ("engine.config", "kernels.reference.pointcloud"),  # ObjectConfig.cloud(): ObjectCloudConfig
-    ("engine.benchmarks.kernels", "kernels.reference.synthetic_batch"),  # random models and rays
-    ("kernels.taichi.neural_field", "kernels.reference.losses"),
-    ("kernels.taichi.params", "kernels.reference.init"),
-    ("kernels.taichi.resample", "kernels.reference.encoding"),
-    ("kernels.taichi.resample", "kernels.reference.init"),
-    ("kernels.taichi.resample", "kernels.reference.resample"),
-    ("kernels.warp.culling", "kernels.reference.culling"),
-    ("kernels.warp.marching_cubes", "kernels.reference.marching_cubes"),
-    ("kernels.warp.pointcloud", "kernels.reference.boxes"),
-    ("kernels.warp.pointcloud", "kernels.reference.pointcloud"),
-    ("kernels.warp.reprojection", "kernels.reference.reprojection"),
-}
+KNOWN_VIOLATIONS: set[tuple[str, str]] = set()
 
 
 def _modules() -> dict[str, Path]:

@@ -15,9 +15,9 @@ import numpy as np
 from engine.backend import select
 from engine.config import MapperConfig
 from engine.training import ModelGroup, print_kernel_profile, sync
-from kernels.reference import synthetic_batch
+from kernels.host import synthetic_batch
 from kernels.spec import ModelSpec, mlp_layer_offsets
-from kernels.taichi.neural_field import as_ndarray
+from kernels.taichi.field import as_ndarray
 
 FP32_FLOOR_FLOPS = 60e12
 """Peak non-tensor fp32 rate used for the floor (H100 SXM: ~67 TFLOP/s; 60 as in DESIGN §5)."""
