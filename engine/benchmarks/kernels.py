@@ -39,6 +39,10 @@ def parse(argv):
     parser.add_argument("--training", choices=("default", "fused", "staged"), default="default",
                         help="training pass: build_kernels' default (fused on CPU for object-size MLPs, "
                              "staged on CUDA) or either one")
+    parser.add_argument("--block-threads", type=int, default=None,
+                        help="fused pass: threads per block (count; default: build_kernels' default)")
+    parser.add_argument("--block-rays", type=int, default=None,
+                        help="fused pass: rays one block trains per pass (count; default: build_kernels' default)")
     return parser.parse_args(argv)
 
 
@@ -70,7 +74,8 @@ def main(argv) -> int:
     slots_nd = as_ndarray(slots, ti.i32)
     active = np.ones(args.objects, dtype=np.int32)
     fused = {"default": None, "fused": True, "staged": False}[args.training]
-    kernels = build_kernels(spec, dtype, mlp_block=args.mlp_block, fused_training=fused)
+    kernels = build_kernels(spec, dtype, mlp_block=args.mlp_block, fused_training=fused,
+                            block_threads=args.block_threads, block_rays=args.block_rays)
     config, adam = LossConfig(), AdamWConfig()
 
     def step():
@@ -95,7 +100,9 @@ def main(argv) -> int:
     floor = samples * flop / FP32_FLOOR_FLOPS
     print(f"backend {args.backend}  dtype {args.dtype}  objects {args.objects}  rays/object {args.rays}  "
           f"samples/ray {spec.samples_per_ray}  samples/step {samples}  "
-          f"training pass {'fused' if kernels.fused_training else 'staged'}")
+          f"training pass {'fused' if kernels.fused_training else 'staged'}"
+          + (f" (block {kernels.plan.threads} threads x {kernels.plan.rays} rays, {kernels.plan.size * (4 if dtype == ti.f32 else 8)} B of block memory)"
+             if kernels.fused_training else ""))
     print(f"first step (compile or cache load + run): {first:.2f} s")
     print(f"FLOP per sample (MLP fwd+bwd, 2/MAC): {flop}")
     print(f"ms per step (train_step + AdamW, median of {args.repeats}): {median * 1e3:.2f}  "

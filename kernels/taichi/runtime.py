@@ -40,7 +40,9 @@ def init(backend: str = "cpu") -> str:
         # Per-offloaded-task timings for `ti.profiler.print_kernel_profiler_info()` (CUDA and x64).
         options["kernel_profiler"] = True
     if backend == "gpu":
-        options["device_memory_fraction"] = 0.5
+        # Several processes may share one card (the device checks compile kernel variants in
+        # parallel before timing them one by one): PRIORMAP_TAICHI_MEMORY_FRACTION lowers the share.
+        options["device_memory_fraction"] = float(os.environ.get("PRIORMAP_TAICHI_MEMORY_FRACTION", "0.5"))
     ti.init(arch=arch, **options)
     if backend == "gpu" and ti.lang.impl.current_cfg().arch != ti.cuda:
         raise BackendUnavailable("--backend gpu asked for CUDA, but Taichi found no CUDA device")
