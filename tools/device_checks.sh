@@ -47,14 +47,14 @@ kbench() {  # kbench LOG ARGS...: kernel benchmark at paper size
   grep -E "training pass|ms per step|ratio to floor" "$log" | sed 's/^/    /' | tee -a "$summary"
 }
 warm_kernels() {  # a tiny run that only compiles (and caches) one training pass
-  python tools/benchmark.py kernels --backend gpu --objects 2 --rays 64 --repeats 1 "$@"
+  timeout 300 python tools/benchmark.py kernels --backend gpu --objects 2 --rays 64 --repeats 1 "$@"
 }
 fused_test() {
   PRIORMAP_TEST_BACKEND=gpu python -m pytest -q -p no:cacheprovider tests/kernels/test_taichi_fused_cuda.py "$@"
 }
 sanitize() {
   local log="$out/memcheck_fused.txt"
-  time_it "compute-sanitizer memcheck, fused CUDA test $*" "$log" 480 \
+  time_it "compute-sanitizer memcheck, fused CUDA test $*" "$log" 330 \
     compute-sanitizer --tool memcheck --print-limit 20 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q \
     -p no:cacheprovider tests/kernels/test_taichi_fused_cuda.py "$@"
   grep -E "ERROR SUMMARY|passed|failed|Invalid|error" "$log" | head -8 | sed 's/^/    /' | tee -a "$summary"
@@ -81,7 +81,7 @@ for what in "$@"; do
     warm_kernels --training fused >"$out/warm_fused.txt" 2>&1 &
     PRIORMAP_TAICHI_PROFILE=1 warm_kernels --training staged >"$out/warm_staged_profile.txt" 2>&1 &
     PRIORMAP_TAICHI_PROFILE=1 warm_kernels --training fused >"$out/warm_fused_profile.txt" 2>&1 &
-    python tools/benchmark.py mapper --backend gpu --synthetic-objects 4 --frames 2 --warmup 1 \
+    timeout 300 python tools/benchmark.py mapper --backend gpu --synthetic-objects 4 --frames 2 --warmup 1 \
       >"$out/warm_mapper.txt" 2>&1 &
     wait
     note "phase A (parallel compiles): $((SECONDS - start)) s"
