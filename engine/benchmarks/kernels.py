@@ -39,6 +39,8 @@ def parse(argv):
     parser.add_argument("--training", choices=("default", "fused", "staged"), default="default",
                         help="training pass: build_kernels' default (fused on CPU for object-size MLPs, "
                              "staged on CUDA) or either one")
+    parser.add_argument("--model", choices=("object", "background"), default="object",
+                        help="model spec: the paper's object model, or the mapper's default background model")
     parser.add_argument("--block-threads", type=int, default=None,
                         help="fused pass: threads per block (count; default: build_kernels' default)")
     parser.add_argument("--block-rays", type=int, default=None,
@@ -61,6 +63,9 @@ def main(argv) -> int:
     from kernels.taichi.params import ObjectModels
 
     spec = ModelSpec()
+    if args.model == "background":
+        from engine.config import BackgroundConfig
+        spec = BackgroundConfig().spec(spec)
     dtype = ti.f32 if args.dtype == "f32" else ti.f64
     rng = np.random.default_rng(args.seed)
     models = ObjectModels(spec, dtype, capacity=args.objects)

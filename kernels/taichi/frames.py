@@ -8,6 +8,8 @@ int32, pose [N, 4, 4] float32 camera-to-world (the layout `kernels.taichi.sample
 import numpy as np
 import taichi as ti
 
+from kernels.taichi import runtime
+
 
 @ti.kernel
 def _write_frame(store_rgb: ti.types.ndarray(dtype=ti.u8, ndim=4), store_depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
@@ -31,6 +33,7 @@ class FrameStore:
         self.capacity = 0
         self.refcount = np.zeros(0, np.int64)
         self.frame_index = np.full(0, -1, np.int64)
+        self._staged = None
         self._allocate(capacity)
 
     def _allocate(self, capacity: int) -> None:
@@ -61,11 +64,20 @@ class FrameStore:
             self._allocate(max(8, 2 * self.capacity))
             free = np.flatnonzero(self.refcount == 0)
         slot = int(free[0])
-        _write_frame(*self.arrays(), slot, np.ascontiguousarray(rgb_u8, np.uint8),
-                     np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(instance, np.int32),
-                     np.ascontiguousarray(T_wc, np.float32))
+        # Staged through device arrays: one copy up that does not wait for the device, where numpy
+        # arguments to the kernel would be copied up and back with a wait.
+        staged = self._staging()
+        for array, host in zip(staged, (rgb_u8, depth, instance, T_wc)):
+            runtime.upload(array, host)
+        _write_frame(*self.arrays(), slot, *staged)
         self.frame_index[slot] = frame_index
         return slot
+
+    def _staging(self):
+        if self._staged is None:
+            self._staged = (ti.ndarray(ti.u8, (self.height, self.width, 3)), ti.ndarray(ti.f32, (self.height, self.width)),
+                            ti.ndarray(ti.i32, (self.height, self.width)), ti.ndarray(ti.f32, (4, 4)))
+        return self._staged
 
     def retain(self, slot: int) -> None:
         self.refcount[slot] += 1

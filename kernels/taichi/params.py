@@ -176,11 +176,10 @@ class ObjectModels:
         return array[1]
 
     def upload_cached(self, name: str, host: np.ndarray, dtype=None):
-        """A device copy of a small host array, uploaded again only when its contents change.
-
-        Every upload to a Taichi ndarray synchronises with the device; per-step inputs that rarely
-        change (slot lists, active flags) thus cost a host comparison instead of a sync. dtype: a
-        Taichi type or its name ('i32', 'f32', ...); default the twin of host's numpy dtype.
+        """A device copy of a small host array, uploaded again only when its contents change
+        (`runtime.upload`: no wait for the device; the host copy stays known to
+        `runtime.uploaded`, so a slot-range check needs no read-back). dtype: a Taichi type or its
+        name ('i32', 'f32', ...); default the twin of host's numpy dtype.
         """
         host = np.ascontiguousarray(host)
         dtype = runtime.twin_of(host.dtype) if dtype is None else runtime.dtype(dtype)
@@ -189,7 +188,7 @@ class ObjectModels:
         if entry is None or entry[0] != key:
             entry = (key, ti.ndarray(dtype, host.shape), None)
         if entry[2] is None or not np.array_equal(entry[2], host):
-            entry[1].from_numpy(host)
+            runtime.upload(entry[1], host, remember=True)
             entry = (key, entry[1], host.copy())
         self._scratch[f"upload:{name}"] = entry
         return entry[1]
@@ -226,7 +225,7 @@ class ObjectModels:
 
     def _slots_ndarray(self, slots: np.ndarray):
         array = ti.ndarray(ti.i32, (len(slots),))
-        array.from_numpy(slots)
+        runtime.upload(array, slots)
         return array
 
     def read_rows(self, name: str, slots) -> np.ndarray:
@@ -248,7 +247,7 @@ class ObjectModels:
         if not np.all(np.isfinite(values)):
             raise ValueError(f"write_rows({name!r}): values contain NaN or inf")
         src = ti.ndarray(dst.dtype, expected)
-        src.from_numpy(np.ascontiguousarray(values, dtype=self._host_dtype(name)))
+        runtime.upload(src, values)
         _scatter_rows(src, self._slots_ndarray(slots), dst)
 
     def _host_dtype(self, name: str):

@@ -22,6 +22,7 @@ import taichi as ti
 from kernels.host.init import FRESH_SCALE, fresh_seed
 from kernels.host.resample import GRID_CHANNELS, INSIDE_TOLERANCE_CELLS, MOMENT_CHANNELS, reframe, relative_transform
 from kernels.spec import ModelSpec
+from kernels.taichi import runtime
 from kernels.taichi.params import ObjectModels, validate_transforms
 from kernels.taichi.sampler import pcg_hash
 
@@ -148,7 +149,7 @@ def resample_grids(models: ObjectModels, slots, new_world_to_cube: np.ndarray, s
     for s in range(count):
         linear, offset = relative_transform(old[s], new[s])
         params[s, 1:10], params[s, 10:13] = linear.ravel(), offset
-    params_array.from_numpy(params)
+    runtime.upload(params_array, params)
     gather, resample = build_resample(models.spec, models.dtype)
     arrays = [models.array(name) for name in CHANNELS]
     gather(count, params_array, *arrays, scratch)

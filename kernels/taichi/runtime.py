@@ -5,7 +5,13 @@ name (`dtype("f32")`), host arrays to device arrays (`as_ndarray`), `sync()` and
 """
 from __future__ import annotations
 
+import collections
+import ctypes
+import functools
 import os
+import typing
+import warnings
+import weakref
 
 import numpy as np
 import taichi as ti
@@ -54,6 +60,56 @@ def current_backend() -> str | None:
     return _initialised_backend
 
 
+class CudaLimits(typing.NamedTuple):
+    """Limits of CUDA device 0 that block plans are checked against (bytes, counts)."""
+
+    name: str
+    multiprocessors: int
+    shared_per_block_optin: int
+    """Shared memory one block may use once it opts in (Taichi opts in for shared arrays > 48 KB)."""
+    shared_per_multiprocessor: int
+    reserved_shared_per_block: int
+    """Shared memory the driver keeps per resident block (1 KB on sm_80 and later)."""
+    threads_per_multiprocessor: int
+    blocks_per_multiprocessor: int
+
+    def resident_blocks(self, shared_bytes: int, threads: int) -> int:
+        """Blocks of `threads` threads and `shared_bytes` of shared memory one multiprocessor holds
+        at once (0 if one does not fit), as far as shared memory and thread counts decide."""
+        if shared_bytes > self.shared_per_block_optin:
+            return 0
+        by_shared = self.shared_per_multiprocessor // (shared_bytes + self.reserved_shared_per_block)
+        return max(0, min(by_shared, self.threads_per_multiprocessor // threads, self.blocks_per_multiprocessor))
+
+
+_CUDA_ATTRIBUTES = {"multiprocessors": 16, "shared_per_block_optin": 97, "shared_per_multiprocessor": 81,
+                    "reserved_shared_per_block": 111, "threads_per_multiprocessor": 39,
+                    "blocks_per_multiprocessor": 106}
+"""CUdevice_attribute values of the CudaLimits fields (cuda.h)."""
+
+
+@functools.lru_cache(maxsize=None)
+def cuda_limits() -> CudaLimits | None:
+    """CudaLimits of device 0 read through the CUDA driver, or None when no driver answers (the
+    CPU backend; a machine without CUDA)."""
+    try:
+        driver = ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return None
+    device = ctypes.c_int()
+    if driver.cuInit(0) != 0 or driver.cuDeviceGet(ctypes.byref(device), 0) != 0:
+        return None
+    values = {}
+    for field, attribute in _CUDA_ATTRIBUTES.items():
+        value = ctypes.c_int()
+        if driver.cuDeviceGetAttribute(ctypes.byref(value), attribute, device) != 0:
+            return None
+        values[field] = value.value
+    name = ctypes.create_string_buffer(256)
+    driver.cuDeviceGetName(name, 256, device)
+    return CudaLimits(name.value.decode(errors="replace"), **values)
+
+
 def dtype(name):
     """The Taichi element type called `name` ('f32', 'f64', 'i32', 'u8'); a Taichi type passes through."""
     if isinstance(name, str):
@@ -85,6 +141,104 @@ def as_ndarray(host: np.ndarray, element_type=None):
     array = ti.ndarray(element_type, np.shape(host))
     array.from_numpy(np.ascontiguousarray(host, dtype=_NUMPY_DTYPES[element_type]))
     return array
+
+
+def data_pointer(array) -> int:
+    """Address of a Taichi ndarray's data (a device pointer on CUDA, host memory on the CPU)."""
+    return int(ti.lang.impl.get_runtime().prog.get_ndarray_data_ptr_as_int(array.arr))
+
+
+class _PinnedUploads:
+    """Host -> device copies that do not wait for the device: each goes through a page-locked
+    staging buffer (cuMemAllocHost) and cuMemcpyHtoDAsync on the legacy default stream, the one
+    Taichi launches on, so it lands after the kernels launched before it and before those after.
+    A staging buffer is reused once the event recorded after its copy has completed."""
+
+    BUFFERS = 8
+
+    def __init__(self):
+        self.driver = ctypes.CDLL("libcuda.so.1")
+        self.ring = collections.deque()  # [pointer, bytes, event]
+
+    def _check(self, result: int, what: str) -> None:
+        if result != 0:
+            raise RuntimeError(f"CUDA driver call {what} failed with error {result}")
+
+    def _buffer(self, nbytes: int):
+        if len(self.ring) < self.BUFFERS:
+            entry = [ctypes.c_void_p(), 0, ctypes.c_void_p()]
+            self._check(self.driver.cuEventCreate(ctypes.byref(entry[2]), 2), "cuEventCreate")  # no timing
+        else:
+            entry = self.ring.popleft()
+            self._check(self.driver.cuEventSynchronize(entry[2]), "cuEventSynchronize")
+        if entry[1] < nbytes:
+            if entry[1]:
+                self._check(self.driver.cuMemFreeHost(entry[0]), "cuMemFreeHost")
+            size = max(nbytes, 1 << 16)
+            self._check(self.driver.cuMemAllocHost_v2(ctypes.byref(entry[0]), ctypes.c_size_t(size)),
+                        "cuMemAllocHost")
+            entry[1] = size
+        self.ring.append(entry)
+        return entry
+
+    def copy(self, device_pointer: int, host: np.ndarray) -> None:
+        entry = self._buffer(host.nbytes)
+        ctypes.memmove(entry[0], host.ctypes.data, host.nbytes)
+        self._check(self.driver.cuMemcpyHtoDAsync_v2(ctypes.c_uint64(device_pointer), entry[0],
+                                                     ctypes.c_size_t(host.nbytes), None), "cuMemcpyHtoDAsync")
+        self._check(self.driver.cuEventRecord(entry[2], None), "cuEventRecord")
+
+
+_pinned_uploads: _PinnedUploads | None = None
+_upload_checked = False
+_uploads_verified = True
+_remembered: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def upload(array, host, remember: bool = False) -> None:
+    """Copy `host` into the Taichi ndarray `array` (same shape; cast to its element type) without
+    waiting for the device. `from_numpy` launches a kernel on host memory, which on CUDA copies
+    it up and back and so waits for every kernel launched before; this one only orders the copy
+    after them (a page-locked staging copy on CUDA, a memory copy on the CPU). The first CUDA
+    upload of a process is read back and compared; should it differ, every later upload falls
+    back to from_numpy (with a warning).
+
+    remember: keep a host copy for `uploaded(array)`; valid while only `upload` writes `array`.
+    $PRIORMAP_SYNC_UPLOADS=1 restores from_numpy (and no host copies): the behaviour benchmarks
+    compare against.
+    """
+    global _pinned_uploads, _upload_checked, _uploads_verified
+    host = np.ascontiguousarray(host, dtype=_NUMPY_DTYPES[array.dtype])
+    if tuple(host.shape) != tuple(array.shape):
+        raise ValueError(f"upload of a {host.shape} array into an ndarray of shape {tuple(array.shape)}")
+    if os.environ.get("PRIORMAP_SYNC_UPLOADS") == "1":
+        array.from_numpy(host)
+        return
+    if remember:
+        _remembered[array] = host.copy()
+    if host.size == 0:
+        return
+    if _initialised_backend == "cpu":
+        destination = np.ctypeslib.as_array((ctypes.c_ubyte * host.nbytes).from_address(data_pointer(array)))
+        destination[:] = host.reshape(-1).view(np.uint8)
+        return
+    if not _uploads_verified:
+        array.from_numpy(host)
+        return
+    if _pinned_uploads is None:
+        _pinned_uploads = _PinnedUploads()
+    _pinned_uploads.copy(data_pointer(array), host)
+    if not _upload_checked:
+        _upload_checked = True
+        if not np.array_equal(array.to_numpy(), host):
+            _uploads_verified = False
+            warnings.warn("asynchronous uploads read back different values on this device: using from_numpy")
+            array.from_numpy(host)
+
+
+def uploaded(array) -> np.ndarray | None:
+    """The host copy of the last `upload(array, ..., remember=True)`, or None."""
+    return _remembered.get(array)
 
 
 def sync() -> None:

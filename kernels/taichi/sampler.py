@@ -7,7 +7,10 @@ and a resumed run continues with exactly the numbers an uninterrupted one would 
 
 import functools
 
+import numpy as np
 import taichi as ti
+
+from kernels.taichi import runtime
 
 
 @ti.func
@@ -23,8 +26,30 @@ def hashed_uniform(seed, step, obj, ray, draw):
     return ti.cast(h >> ti.u32(8), ti.f64) * (1.0 / 16777216.0)
 
 
+class RaySampler:
+    """The sampler kernel of one (samples per ray, float type). Arguments as the kernel's; numpy
+    arrays among them (a step's keyframe schedule) go into cached device arrays through
+    `runtime.upload`, which does not wait for the device (passing numpy to a Taichi kernel does)."""
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+        self._staged: dict = {}
+
+    def __call__(self, *arguments):
+        device = []
+        for index, argument in enumerate(arguments):
+            if isinstance(argument, np.ndarray):
+                key = (index, argument.shape, argument.dtype.str)
+                if key not in self._staged:
+                    self._staged[key] = ti.ndarray(runtime.twin_of(argument.dtype), argument.shape)
+                runtime.upload(self._staged[key], argument)
+                argument = self._staged[key]
+            device.append(argument)
+        self.kernel(*device)
+
+
 @functools.lru_cache(maxsize=None)
-def build_sampler(samples_per_ray: int, dtype=ti.f32):
+def build_sampler(samples_per_ray: int, dtype=ti.f32) -> RaySampler:
     """Compile-time constants: samples per ray and the float type of the outputs."""
     S = samples_per_ray
 
@@ -135,7 +160,7 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32):
                 target_mask[k, r] = ti.cast(1.0 if frame_instance[slot, pv, pu] == object_instance[k] else 0.0, dtype)
                 ray_weight[k, r] = 1.0
 
-    return sample_rays
+    return RaySampler(sample_rays)
 
 
 class RayBatch:

@@ -43,3 +43,30 @@ def test_pass_options_key_only_their_pass():
 
 def test_every_encoding_of_the_spec_has_kernels():
     assert sorted(ENCODINGS) == sorted(spec_module.ENCODINGS)
+
+
+def test_fused_plan_is_checked_against_the_card():
+    from kernels.taichi.field.fused import FusedOptions, block_plan, shared_memory_verdict
+    from kernels.taichi.runtime import CudaLimits
+
+    h100 = CudaLimits("H100-like", multiprocessors=132, shared_per_block_optin=227 * 1024,
+                      shared_per_multiprocessor=228 * 1024, reserved_shared_per_block=1024,
+                      threads_per_multiprocessor=2048, blocks_per_multiprocessor=32)
+    plan_bytes = block_plan(SPEC, ti.f32, 64, 4).size * 4
+    assert 48 * 1024 < plan_bytes < 114 * 1024  # dynamic shared memory, two blocks per multiprocessor
+    assert shared_memory_verdict(SPEC, ti.f32, FusedOptions(64, 4), h100) == (2, None)
+    assert h100.resident_blocks(1024, 1024) == 2  # the thread count decides
+    small = h100._replace(name="48 KB card", shared_per_block_optin=48 * 1024)
+    resident, reason = shared_memory_verdict(SPEC, ti.f32, FusedOptions(64, 4), small)
+    assert resident == 0 and f"{plan_bytes} B" in reason and "48 KB card" in reason
+    assert shared_memory_verdict(SPEC, ti.f32, FusedOptions(64, 4), None)[0] == 0  # no driver, no fused pass
+
+
+def test_vmap_size_mlp_defaults_to_the_staged_pass():
+    from kernels.spec import ModelSpec
+    from kernels.taichi.field.build import _default_pass
+    from kernels.taichi.field.fused import FusedOptions
+
+    wide = ModelSpec(encoding="frequency", geometry_hidden=(128, 128, 128, 128), color_hidden=(128, 128))
+    assert _default_pass(wide, ti.f32, "cpu", FusedOptions(64, 4)) == (False, None)
+    assert _default_pass(SPEC, ti.f32, "cpu", FusedOptions(64, 4)) == (True, None)

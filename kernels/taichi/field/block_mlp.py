@@ -1,6 +1,7 @@
 """MLP layers of the fused training pass: each layer over a chunk of samples as a register-tiled
 block matrix product in block memory (forward, backward to the layer input, and the weight-gradient
-accumulation [W | b] += delta^T [input | 1]), and the compile-time plan of where they live."""
+accumulation W += delta^T input, b += column sums of delta), and the compile-time plan of where they
+live."""
 import functools
 import math
 import typing
@@ -48,8 +49,8 @@ class Tiling(typing.NamedTuple):
 
 
 class SampleRows(typing.NamedTuple):
-    """A [chunk samples x width] region of block memory, `stride` scalars per sample; input
-    regions carry a constant 1.0 in column `width` (the bias gradient's input)."""
+    """A [chunk samples x width] region of block memory, `stride` scalars per sample (an odd
+    stride for layer inputs, so that a warp's rows start in distinct banks)."""
 
     offset: int
     stride: int
@@ -67,7 +68,7 @@ class MlpPlan(typing.NamedTuple):
     size: int  # parameters
     forward: tuple  # Tiling per layer of output = input @ W^T    (chunk x fan_out)
     backward: tuple  # Tiling per layer of input delta = delta @ W (chunk x fan_in)
-    reduction: tuple  # Tiling per layer of dW|db += delta^T [input | 1] (fan_out x fan_in + 1)
+    reduction: tuple  # Tiling per layer of dW += delta^T input (fan_out x fan_in; db: one output a thread)
 
     @staticmethod
     def of(widths: tuple[int, ...], samples: int, threads: int, take: typing.Callable[[int], int]) -> "MlpPlan":
@@ -85,12 +86,12 @@ class MlpPlan(typing.NamedTuple):
             layers, tuple(rows), tuple(weights), take(size), size,
             tuple(Tiling.of(samples, fan_out, fan_in, threads) for _, _, fan_in, fan_out in layers),
             tuple(Tiling.of(samples, fan_in, fan_out, threads) for _, _, fan_in, fan_out in layers),
-            tuple(Tiling.of(fan_out, fan_in + 1, samples, threads) for _, _, fan_in, fan_out in layers))
+            tuple(Tiling.of(fan_out, fan_in, samples, threads) for _, _, fan_in, fan_out in layers))
 
 
 def _odd_stride(width: int) -> int:
-    """Smallest odd stride > width: one spare column, and rows that start in different banks."""
-    return width + 1 if width % 2 == 0 else width + 2
+    """Smallest odd stride >= width: rows that start in different banks."""
+    return width + 1 if width % 2 == 0 else width
 
 
 class BlockProducts(typing.NamedTuple):
@@ -101,7 +102,7 @@ class BlockProducts(typing.NamedTuple):
     reduce: typing.Callable
     load_weights: typing.Callable
     """(mem, blk, tid, mlp, params: template, slot): weights into block memory (rows padded to an
-    odd stride), the gradient accumulator to 0 and the constant 1.0 column of every layer input."""
+    odd stride) and the gradient accumulator to 0."""
     flush: typing.Callable
     """(mem, blk, tid, mlp, grad: template, slot): the accumulated gradient into row `slot` of `grad`."""
 
@@ -173,9 +174,10 @@ def block_products(dt, memory: BlockMemory, chunk: int) -> BlockProducts:
 
     @ti.func
     def reduce_product(mem: ti.template(), blk, tid, mlp: ti.template(), layer: ti.template()):
-        """Gradient accumulator of [W | b] += delta^T [input | 1] over the chunk's samples (each
-        tile of [W | b] has one owner: no atomics)."""
-        w_off, b_off, fan_in, _ = ti.static(mlp.layers[layer])
+        """Gradient accumulators of W += delta^T input and b += sum of delta over the chunk's
+        samples (each tile of W and each bias has one owner: no atomics). The bias is a separate
+        loop so that W's tiles divide fan_out x fan_in exactly (64 x 65 tiled unevenly)."""
+        w_off, b_off, fan_in, fan_out = ti.static(mlp.layers[layer])
         delta, inputs, tiling = ti.static(mlp.rows[layer + 1], mlp.rows[layer], mlp.reduction[layer])
         tr, tc, ct = ti.static(tiling.tile_rows, tiling.tile_cols, tiling.col_tiles)
         for k in range(rounds(tiling.tiles, tid)):
@@ -193,12 +195,14 @@ def block_products(dt, memory: BlockMemory, chunk: int) -> BlockProducts:
                         acc[u, q] += d[u] * a[q]
             for u in ti.static(range(tr)):
                 for q in ti.static(range(tc)):
-                    j = row0 + u
-                    i = col0 + ct * q
-                    address = mlp.gradient + b_off + j
-                    if i < fan_in:
-                        address = mlp.gradient + w_off + j * fan_in + i
+                    address = mlp.gradient + w_off + (row0 + u) * fan_in + col0 + ct * q
                     mset(mem, blk, address, mget(mem, blk, address) + acc[u, q])
+        for k in range(rounds(fan_out, tid)):
+            j = tid + k * threads
+            acc = ti.cast(zero, dt)
+            for n in range(chunk):
+                acc += mget(mem, blk, delta.offset + n * delta.stride + j)
+            mset(mem, blk, mlp.gradient + b_off + j, mget(mem, blk, mlp.gradient + b_off + j) + acc)
 
     @ti.func
     def load_weights(mem: ti.template(), blk, tid, mlp: ti.template(), params: ti.template(), slot):
@@ -212,9 +216,6 @@ def block_products(dt, memory: BlockMemory, chunk: int) -> BlockProducts:
             for k in range(rounds(fan_out, tid)):
                 j = tid + k * threads
                 mset(mem, blk, b_mem + j, params[slot, b_off + j])
-            rows = ti.static(mlp.rows[layer])
-            for k in range(rounds(chunk, tid)):
-                mset(mem, blk, rows.offset + (tid + k * threads) * rows.stride + rows.width, 1.0)
         for k in range(rounds(mlp.size, tid)):
             mset(mem, blk, mlp.gradient + tid + k * threads, 0.0)
 

@@ -6,12 +6,19 @@ in, say, `render_samples` share their training kernel and compile it once (Taich
 kernel on its first launch). Object, ray and point counts are runtime shapes.
 """
 import dataclasses
+import os
+import warnings
 
 import taichi as ti
 
 from kernels.spec import ModelSpec
 from kernels.taichi import runtime
+from kernels.taichi.field.fused import FusedOptions, shared_memory_verdict
 from kernels.taichi.field.interface import NeuralFieldKernels
+
+TRAINING_PASS_VARIABLE = "PRIORMAP_TRAINING_PASS"
+"""Environment variable ('fused' or 'staged') overriding the default training pass (benchmarks
+and device checks compare the two without editing configs); an explicit fused_training wins."""
 
 _KERNEL_SETS: dict = {}
 
@@ -39,11 +46,13 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
     share one kernel set, and sets that differ share every kernel whose options agree.
 
     render_samples: compile-time samples per ray of `render` (24 for keyframe synthesis).
-    fused_training: train with the fused pass instead of the staged one. Default: fused on the
-        CPU for MLPs up to 64 wide and 3 hidden layers in all (the object model: 1.2-1.6x faster
-        there), staged otherwise (a vMAP-size background, 4 x 128 + 2 x 128 hidden, 1024 rays:
-        0.45 s per step fused vs 0.34-0.44 s staged, and a 424 s cold compile) and on CUDA, where
-        the fused pass's shared-memory build is not yet validated (kernels/taichi/field/fused.py).
+    fused_training: train with the fused pass instead of the staged one. Default: fused for MLPs
+        up to 64 wide and 3 hidden layers in all (the object model: 1.2-1.6x faster on the CPU),
+        staged otherwise (a vMAP-size background, 4 x 128 + 2 x 128 hidden, 1024 rays: 0.45 s per
+        step fused vs 0.34-0.44 s staged on the CPU, and a 424 s cold compile); on CUDA fused only
+        where its block plan fits the card's shared memory, else staged with the reason in
+        `fallback_reason` (and a warning). $PRIORMAP_TRAINING_PASS = fused | staged overrides the
+        default. Explicit fused_training=True on a card it does not fit is an error.
     feature_major: per-sample scratch layout of the staged pass, render and query, default
         feature-major (consecutive samples of one feature contiguous: coalesced on CUDA).
         Sample-major (False) is kept and tested.
@@ -68,10 +77,12 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
     reduction_tile = (1024 if backend == "gpu" else 2048) if reduction_tile is None else reduction_tile
     interleaved_reduction = backend == "gpu" if interleaved_reduction is None else interleaved_reduction
     mlp_block = 4 if mlp_block is None else mlp_block
-    if fused_training is None:
-        fused_training = backend == "cpu" and _fused_pays_on_cpu(spec)
     block_threads = 64 if block_threads is None else block_threads
     block_rays = max(1, block_threads // spec.samples_per_ray) if block_rays is None else block_rays
+    fallback_reason = None
+    if fused_training is None:
+        fused_training, fallback_reason = _default_pass(spec, dtype, backend, FusedOptions(int(block_threads),
+                                                                                          int(block_rays)))
     if min(int(reduction_tile), int(render_samples), int(mlp_block), int(block_threads), int(block_rays)) < 1:
         raise ValueError(f"reduction_tile, render_samples, mlp_block, block_threads and block_rays must be >= 1, "
                          f"got {reduction_tile}, {render_samples}, {mlp_block}, {block_threads}, {block_rays}")
@@ -81,11 +92,32 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
                             int(mlp_block), bool(fused_training), int(block_threads), int(block_rays))
     key = (spec, dtype, options)
     if key not in _KERNEL_SETS:
-        _KERNEL_SETS[key] = NeuralFieldKernels(spec, dtype, options, shared_memory=backend == "gpu")
+        kernels = NeuralFieldKernels(spec, dtype, options, shared_memory=backend == "gpu")
+        kernels.fallback_reason = fallback_reason
+        if fallback_reason:
+            warnings.warn(f"training with the staged pass: {fallback_reason}", stacklevel=2)
+        _KERNEL_SETS[key] = kernels
     return _KERNEL_SETS[key]
 
 
-def _fused_pays_on_cpu(spec: ModelSpec) -> bool:
-    """Whether the fused pass is the faster one on the CPU for `spec` (measured, see build_kernels)."""
+def _default_pass(spec: ModelSpec, dtype, backend: str, fused_options: FusedOptions) -> tuple[bool, str | None]:
+    """(fused?, why the fused pass was not taken where it would have been) for `build_kernels`'
+    default: the environment override, else the measured rule for the MLP size, then on CUDA the
+    block plan against the card's shared memory."""
+    choice = os.environ.get(TRAINING_PASS_VARIABLE, "")
+    if choice not in ("", "fused", "staged"):
+        raise ValueError(f"${TRAINING_PASS_VARIABLE} must be 'fused' or 'staged', got {choice!r}")
+    if choice == "staged" or (not choice and not _fused_pays(spec)):
+        return False, None
+    if backend == "gpu":
+        _, reason = shared_memory_verdict(spec, dtype, fused_options, runtime.cuda_limits())
+        if reason is not None:
+            return False, f"the fused pass does not fit: {reason}"
+    return True, None
+
+
+def _fused_pays(spec: ModelSpec) -> bool:
+    """Whether the fused pass is the faster one for `spec`: object-size MLPs (measured on the CPU,
+    see build_kernels)."""
     hidden = (*spec.geometry_hidden, *spec.color_hidden)
-    return max(hidden, default=0) <= 64 and len(hidden) <= 3
+    return bool(spec.geometry_hidden) and bool(spec.color_hidden) and max(hidden) <= 64 and len(hidden) <= 3

@@ -1,23 +1,30 @@
-"""The fused training pass (the CPU default for object-size MLPs; opt-in on CUDA).
+"""The fused training pass (the default for object-size MLPs; on CUDA where its block plan fits).
 
-Blocks of `threads` threads each own one object and loop over chunks of `rays` rays (56 samples
-by default); per chunk, between barriers: embeddings, every MLP layer as a register-tiled block
-matrix product (`block_mlp`), sigmoids, per-ray compositing and losses, then per layer the weight
-gradient [W | b] += delta^T [input | 1] into the block's accumulators and the input delta in place
-of the input (ReLU-masked), and the encodings' backward (grid gradients: atomics, unless the
-encoding's block variant accumulates them in block memory). Activations never leave block memory
-(`block`): CUDA shared memory, or on the CPU a scratch row per block with the block's threads run
-one after another between barriers (the same code, so the CPU tests check the CUDA algorithm).
-Weight gradients are flushed once per block.
+A launch has `blocks` blocks of `threads` threads; the batch's work items (chunks of `rays` rays
+of one object, 56 samples by default) are cut into `blocks` contiguous ranges of equal length, so
+every block finishes within one chunk of the others whatever the number of objects (on CUDA,
+`blocks` = the blocks resident at once: multiprocessors x blocks that fit one). A block loads an
+object's weights into its memory when its range enters the object and flushes the object's
+gradients when it leaves (once or twice per block). Per chunk, between barriers: embeddings, every
+MLP layer as a register-tiled block matrix product (`block_mlp`), sigmoids, per-ray compositing and
+losses, then per layer the weight gradient (W += delta^T input, b += sum of delta) into the block's
+accumulators and the input delta in place of the input (ReLU-masked), and the encodings' backward
+(grid gradients: atomics, unless the encoding's block variant accumulates them in block memory).
+Activations never leave block memory (`block`): CUDA shared memory, or on the CPU a scratch row
+per block with the block's threads run one after another between barriers (the same code, so the
+CPU tests check the CUDA algorithm, object changes inside a block included).
+
+On CUDA the plan is checked against the card (`shared_memory_verdict`, limits read from the
+driver: `runtime.cuda_limits`): a plan larger than a block may opt in to (227 KB on an H100)
+falls back to the staged pass with the reason (build_kernels). The default plan takes 87 KB
+(f32): Taichi places a shared array over 48 KB in dynamic shared memory and opts the kernel in.
 
 Measured on the 2-core CPU (`python tools/benchmark.py kernels --backend cpu --objects 4 --rays
 1024 --repeats 15 [--training staged]`, f32, load ~4 from other jobs, three interleaved pairs):
 median 122-162 ms per step (0.35-0.47 M samples/s) vs 191-194 ms (0.30 M samples/s) for the staged
-pass. Its CUDA shared-memory build is NOT yet validated: its first version stopped with
-CUDA_ERROR_ILLEGAL_ADDRESS on an H200; this one (no f32 atomics on shared memory, a barrier after
-each block's flush) has not run on a GPU. `tests/kernels/test_taichi_fused_cuda.py` and
-`tools/benchmark.py kernels --training fused` check it there. Its cold compile is slow: ~2 min on
-the GPU machine, 2-4 min on the 2-core CPU (7 min for a vMAP-size MLP).
+pass. Its cold compile is slow: ~2 min on the GPU machine, 2-4 min on the 2-core CPU (7 min for a
+vMAP-size MLP). CUDA validation: `tests/kernels/test_taichi_fused_cuda.py` (also under
+compute-sanitizer, `tools/device_checks.sh sanitize`) and `tools/benchmark.py kernels --training fused`.
 """
 import collections
 import dataclasses
@@ -29,15 +36,13 @@ import typing
 import taichi as ti
 
 from kernels.spec import ModelSpec
+from kernels.taichi import runtime
 from kernels.taichi.field.block import block_memory
 from kernels.taichi.field.block_mlp import MlpPlan, block_products
 from kernels.taichi.field.common import array_types, point_funcs
 from kernels.taichi.field.compositing import compositing
 from kernels.taichi.field.encodings import build_encoding
 from kernels.taichi.field.scratch import Buffers
-
-SHARED_MEMORY_BYTES = 227 * 1024
-"""Shared memory one CUDA block may opt in to on an H100/H200 (the fused pass's block memory)."""
 
 _TrainArrays = collections.namedtuple("_TrainArrays", (
     "grids", "mlps", "world_to_cube", "grad_grids", "grad_mlps", "slots", "ray_origin", "ray_dir", "sample_t",
@@ -94,6 +99,22 @@ def block_plan(spec: ModelSpec, dt, threads: int, rays: int) -> BlockPlan:
     return BlockPlan.of(spec, threads, rays, build_encoding(spec, dt).block_scalars(threads))
 
 
+def shared_memory_verdict(spec: ModelSpec, dt, options: FusedOptions, limits) -> tuple[int, str | None]:
+    """(resident blocks per multiprocessor, None) if the fused pass's block plan for `spec` fits
+    the CUDA device described by `limits` (`runtime.CudaLimits`), else (0, why not)."""
+    plan = block_plan(spec, dt, options.block_threads, options.block_rays)
+    block_bytes = plan.size * (4 if dt == ti.f32 else 8)
+    if limits is None:
+        return 0, "no CUDA driver answered the device-limit query"
+    if options.block_threads > 1024:
+        return 0, f"{options.block_threads} threads per block exceed CUDA's 1024"
+    resident = limits.resident_blocks(block_bytes, options.block_threads)
+    if resident < 1:
+        return 0, (f"its block plan needs {block_bytes} B of shared memory per block ({options.block_threads} "
+                   f"threads x {options.block_rays} rays); {limits.name} allows {limits.shared_per_block_optin} B")
+    return resident, None
+
+
 class FusedPass:
     """The fused pass of one (spec, float type, options); one Taichi kernel."""
 
@@ -105,22 +126,26 @@ class FusedPass:
         """Block memory in CUDA shared memory (else a scratch row per block, the same algorithm
         run thread by thread on the CPU)."""
         self.plan = block_plan(spec, dt, options.block_threads, options.block_rays)
-        block_bytes = self.plan.size * (4 if dt == ti.f32 else 8)
-        if shared and block_bytes > SHARED_MEMORY_BYTES:
-            raise ValueError(f"the fused pass needs {block_bytes} bytes of shared memory per block for this spec "
-                             f"(at most {SHARED_MEMORY_BYTES}); use fewer block_rays or fused_training=False")
-        self.target_blocks = 528 if shared else 4 * (os.cpu_count() or 1)
-        """Blocks per launch to aim for (an H100's 132 SMs x 4; 4 per CPU thread): each block loops
-        over its object's chunks and flushes its gradients once."""
+        if shared:
+            limits = runtime.cuda_limits()
+            resident, reason = shared_memory_verdict(spec, dt, options, limits)
+            if reason is not None:
+                raise ValueError(f"the fused pass does not fit this CUDA device: {reason}; use fewer block_rays "
+                                 f"or fused_training=False")
+            self.target_blocks = limits.multiprocessors * resident
+        else:
+            self.target_blocks = 4 * (os.cpu_count() or 1)
+        """Blocks per launch: on CUDA as many as are resident at once (multiprocessors x blocks
+        that fit one), so the balanced ranges of `train_fused` finish together; 4 per CPU thread."""
         self.kernel = _build(spec, dt, self.plan, shared)
 
     def launch(self, buffers: Buffers, arrays: tuple, scalars: tuple, batch: int, rays: int) -> None:
         """One launch over `arrays` (the train_step arrays, then terms, object_weight, ray_out)."""
-        chunks = math.ceil(rays / self.plan.rays)
-        blocks_per_object = max(1, min(chunks, math.ceil(self.target_blocks / max(batch, 1))))
+        items = batch * math.ceil(rays / self.plan.rays)
+        blocks = max(1, min(items, self.target_blocks))
         # CUDA keeps block memory on chip; the CPU gives each block a scratch row.
-        memory = buffers.get("block_memory", (1, 1) if self.shared else (batch * blocks_per_object, self.plan.size))
-        self.kernel(*arrays, memory, *scalars, blocks_per_object)
+        memory = buffers.get("block_memory", (1, 1) if self.shared else (blocks, self.plan.size))
+        self.kernel(*arrays, memory, *scalars, blocks)
 
 
 @functools.lru_cache(maxsize=None)
@@ -324,35 +349,56 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
             grid_chunk(mem, blk, tid, io, slot)
 
     @ti.func
-    def train_block(mem: ti.template(), blk, tid, io: ti.template(), b, p, blocks_per_object, rays,
-                    color_weight, mask_weight, variance_epsilon):
-        """Block p of object b: chunks p, p + blocks_per_object, ... Threads meet at a barrier
-        after each phase on CUDA; on the CPU (tid < 0) each phase runs thread after thread."""
-        slot = io.slots[b]
-        chunks = (rays + chunk_rays - 1) // chunk_rays
+    def train_chunk(mem: ti.template(), blk, tid, io: ti.template(), b, slot, c, rays, color_weight, mask_weight,
+                    variance_epsilon):
+        """Chunk c of batch entry b, phase after phase. Threads meet at a barrier after each phase
+        on CUDA; on the CPU (tid < 0) each phase runs thread after thread."""
+        for phase in ti.static(phases):
+            if ti.static(shared):
+                run_phase(phase, mem, blk, tid, io, b, slot, c, rays, color_weight, mask_weight, variance_epsilon)
+                ti.simt.block.sync()
+            else:
+                for thread in range(threads):
+                    run_phase(phase, mem, blk, thread, io, b, slot, c, rays, color_weight, mask_weight,
+                              variance_epsilon)
+
+    @ti.func
+    def setup_object(mem: ti.template(), blk, tid, io: ti.template(), slot):
         if ti.static(shared):
             block_setup(mem, blk, tid, io, slot)
             ti.simt.block.sync()
         else:
             for thread in range(threads):
                 block_setup(mem, blk, thread, io, slot)
-        for k in range((chunks - p + blocks_per_object - 1) // blocks_per_object):
-            c = p + k * blocks_per_object
-            for phase in ti.static(phases):
-                if ti.static(shared):
-                    run_phase(phase, mem, blk, tid, io, b, slot, c, rays, color_weight, mask_weight,
-                              variance_epsilon)
-                    ti.simt.block.sync()
-                else:
-                    for thread in range(threads):
-                        run_phase(phase, mem, blk, thread, io, b, slot, c, rays, color_weight, mask_weight,
-                                  variance_epsilon)
+
+    @ti.func
+    def flush_object(mem: ti.template(), blk, tid, io: ti.template(), b, slot):
         if ti.static(shared):
             block_flush(mem, blk, tid, io, b, slot)
-            ti.simt.block.sync()  # a grid-stride loop may hand this block its next (object, block)
+            ti.simt.block.sync()  # before the block memory is set up again
         else:
             for thread in range(threads):
                 block_flush(mem, blk, thread, io, b, slot)
+
+    @ti.func
+    def train_range(mem: ti.template(), blk, tid, io: ti.template(), first, last, chunks, rays, color_weight,
+                    mask_weight, variance_epsilon):
+        """Work items first .. last - 1 of block blk (item w: chunk w % chunks of batch entry
+        w // chunks); the object's weights come in and its gradients go out at each change of
+        object (the same for every thread of the block, so the barriers inside are uniform)."""
+        b = -1
+        slot = 0
+        for w in range(first, last):
+            entry = w // chunks
+            if entry != b:
+                if b >= 0:
+                    flush_object(mem, blk, tid, io, b, slot)
+                b = entry
+                slot = io.slots[b]
+                setup_object(mem, blk, tid, io, slot)
+            train_chunk(mem, blk, tid, io, b, slot, w - b * chunks, rays, color_weight, mask_weight, variance_epsilon)
+        if b >= 0:
+            flush_object(mem, blk, tid, io, b, slot)
 
     @ti.kernel
     def train_fused(grid_shape: arr2, grid_color: arr2, mlp_geometry: arr2, mlp_color: arr2, world_to_cube: arr3,
@@ -361,7 +407,10 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
                     target_depth: arr2, target_mask: arr2, ray_weight: arr2,
                     terms: arr2, object_weight: arr1, ray_out: arr3, block_memory: arr2,
                     color_weight: dt, mask_weight: dt, variance_epsilon: dt, zero_grads: ti.i32,
-                    blocks_per_object: ti.i32):
+                    blocks: ti.i32):
+        """Block blk of `blocks` trains the contiguous range blk * T / blocks .. (blk + 1) * T / blocks
+        of the T = batch x chunks work items (chunks of chunk_rays rays), so blocks stay balanced
+        to one chunk whatever the number of objects."""
         batch = sample_t.shape[0]
         rays = sample_t.shape[1]
         rays_.begin_step(grad_grid_shape, grad_grid_color, grad_mlp_geometry, grad_mlp_color, terms, object_weight,
@@ -372,15 +421,19 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
             slots=slots, ray_origin=ray_origin, ray_dir=ray_dir, sample_t=sample_t, target_rgb=target_rgb,
             target_depth=target_depth, target_mask=target_mask, ray_weight=ray_weight, terms=terms,
             object_weight=object_weight, ray_out=ray_out))
+        chunks = (rays + chunk_rays - 1) // chunk_rays
+        total = ti.cast(batch * chunks, ti.i64)  # the products below exceed 32 bits
         if ti.static(shared):
             ti.loop_config(block_dim=threads)
-            for b, p, tid in ti.ndrange(batch, blocks_per_object, threads):
+            for blk, tid in ti.ndrange(blocks, threads):
                 mem = ti.simt.block.SharedArray((plan.size,), dt)
-                train_block(mem, 0, tid, io, b, p, blocks_per_object, rays, color_weight, mask_weight,
+                train_range(mem, 0, tid, io, ti.cast(blk * total // blocks, ti.i32),
+                            ti.cast((blk + 1) * total // blocks, ti.i32), chunks, rays, color_weight, mask_weight,
                             variance_epsilon)
         else:
-            for b, p in ti.ndrange(batch, blocks_per_object):
-                train_block(block_memory, b * blocks_per_object + p, -1, io, b, p, blocks_per_object, rays,
-                            color_weight, mask_weight, variance_epsilon)
+            for blk in range(blocks):
+                train_range(block_memory, blk, -1, io, ti.cast(blk * total // blocks, ti.i32),
+                            ti.cast((blk + 1) * total // blocks, ti.i32), chunks, rays, color_weight, mask_weight,
+                            variance_epsilon)
 
     return train_fused

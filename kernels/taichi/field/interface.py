@@ -6,6 +6,7 @@ import taichi as ti
 
 from kernels.host.losses import LossConfig
 from kernels.spec import ModelSpec
+from kernels.taichi import runtime
 from kernels.taichi.field.compositing import RAY_OUTPUTS
 from kernels.taichi.field.fused import FusedOptions, block_plan, fused_pass
 from kernels.taichi.field.mlp import MlpLayout
@@ -36,6 +37,9 @@ class NeuralFieldKernels:
         self.shared_memory = shared_memory
         """Block memory of the fused pass in CUDA shared memory (else a scratch row per block, the
         same algorithm run thread by thread on the CPU)."""
+        self.fallback_reason: str | None = None
+        """Why the default training pass is the staged one where the fused one would have been
+        chosen (build_kernels sets it; e.g. a block plan larger than the card's shared memory)."""
         self.numpy_dtype = np.float32 if dtype == ti.f32 else np.float64
         self.geometry = MlpLayout.of(spec.geometry_widths)
         self.color = MlpLayout.of(spec.color_widths)
@@ -79,10 +83,13 @@ class NeuralFieldKernels:
         return capacity
 
     def _check_slots(self, slots, count: int, capacity: int, name: str = "slots") -> None:
-        """Shape, dtype and range (one small device->host copy: an out-of-range row would read
-        another allocation's memory inside the kernel)."""
+        """Shape, dtype and range: an out-of-range row would read another allocation's memory
+        inside the kernel. Arrays filled by `runtime.upload(..., remember=True)` are checked on
+        their host copy; others cost a device->host copy (which waits for the device)."""
         self._check_array(name, slots, (count,), ti.i32)
-        host = slots.to_numpy()
+        host = runtime.uploaded(slots)
+        if host is None:
+            host = slots.to_numpy()
         if count and (host.min() < 0 or host.max() >= capacity):
             raise ValueError(f"{name} must index params rows in [0, {capacity}), got values in "
                              f"[{host.min()}, {host.max()}]")
