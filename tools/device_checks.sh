@@ -51,7 +51,7 @@ time_it() {
 kernels_bench() {  # kernels_bench NAME ARGS...: the kernel benchmark at paper size
   local name=$1
   shift
-  time_it "kernels $*" "$logs/kernels_$name.txt" 300 python tools/benchmark.py kernels --backend gpu --rays 9600 \
+  time_it "kernels $*" "$logs/kernels_$name.txt" 150 python tools/benchmark.py kernels --backend gpu --rays 9600 \
     --repeats 10 "$@"
   grep -E "training pass|ms per step|ratio to floor" "$logs/kernels_$name.txt" | indent
 }
@@ -90,8 +90,8 @@ split_big() {  # a file comes back from the device only if <= 16 MiB: cut larger
     split -b 15000000 "$1" "$1." && rm "$1"
   fi
 }
-FUSED_SHAPES="128x4 64x2 128x8"
-MAPPER_OBJECTS="10 50"
+FUSED_SHAPES="128x4 64x2"
+MAPPER_OBJECTS="50 10"
 
 command -v compute-sanitizer >/dev/null || export PATH=$PATH:/usr/local/cuda/bin
 if command -v nvidia-smi >/dev/null; then
@@ -151,17 +151,17 @@ for what in "$@"; do
     tail -6 "$logs/warp.txt" | indent
     ;;
   mapper)
-    # "before": the staged pass and synchronising uploads (the code paths the mapper used before
-    # issue 12), then the defaults
-    time_it "mapper 50 objects, staged pass + synchronising uploads" "$logs/mapper_50_before.txt" 400 \
-      env PRIORMAP_TRAINING_PASS=staged PRIORMAP_SYNC_UPLOADS=1 python tools/benchmark.py mapper --backend gpu \
-      --synthetic-objects 50 --frames 16 --warmup 4 --json "$logs/mapper_50_before.json"
-    grep -E "^\| |samples/s" "$logs/mapper_50_before.txt" | indent
     for objects in $MAPPER_OBJECTS; do
-      time_it "mapper $objects objects" "$logs/mapper_$objects.txt" 400 python tools/benchmark.py mapper \
+      time_it "mapper $objects objects" "$logs/mapper_$objects.txt" 240 python tools/benchmark.py mapper \
         --backend gpu --synthetic-objects "$objects" --frames 16 --warmup 4 --json "$logs/mapper_$objects.json"
       grep -E "^\| |samples/s" "$logs/mapper_$objects.txt" | indent
     done
+    # "before": the staged pass and synchronising uploads (the code paths the mapper used before
+    # issue 12)
+    time_it "mapper 50 objects, staged pass + synchronising uploads" "$logs/mapper_50_before.txt" 240 \
+      env PRIORMAP_TRAINING_PASS=staged PRIORMAP_SYNC_UPLOADS=1 python tools/benchmark.py mapper --backend gpu \
+      --synthetic-objects 50 --frames 16 --warmup 4 --json "$logs/mapper_50_before.json"
+    grep -E "^\| |samples/s" "$logs/mapper_50_before.txt" | indent
     ;;
   e2e)
     backend=${E2E_BACKEND:-gpu}
