@@ -15,6 +15,7 @@
 #   sanitize the fused pass's CUDA test under compute-sanitizer --tool memcheck
 #   bench    kernel benchmark K = 10, 50, 100 (R = 9600) fused, K = 50 staged (kernel profile)
 #            and fused block shapes; the Warp benchmark
+#   scaling  kernel benchmark K = 10 and 100 (fused)
 #   mapper   mapper benchmark, 10 and 50 synthetic objects (paper settings, 640x480), and 50 with the
 #            staged pass and synchronising uploads (the "before")
 #   e2e      MuJoCo scenes (tabletop 200 frames, room 120, EGL), tools/reconstruct.py --backend gpu
@@ -90,8 +91,15 @@ split_big() {  # a file comes back from the device only if <= 16 MiB: cut larger
     split -b 15000000 "$1" "$1." && rm "$1"
   fi
 }
-FUSED_SHAPES="128x4 64x2"
-MAPPER_OBJECTS="50 10"
+# what the benchmarks cover (a short visit sets fewer): kernel benchmark object counts, fused block
+# shapes (threads x rays) beside the default, mapper object counts, the "before" mapper run, and
+# the kernel profile of the staged pass (compiled apart: the profiler is part of Taichi's cache key)
+BENCH_OBJECTS=${BENCH_OBJECTS-"10 50 100"}
+FUSED_SHAPES=${FUSED_SHAPES-"128x4 64x2"}
+MAPPER_OBJECTS=${MAPPER_OBJECTS-"50 10"}
+MAPPER_BEFORE=${MAPPER_BEFORE-1}
+STAGED_PROFILE=${STAGED_PROFILE-1}
+WARP_BENCH=${WARP_BENCH-1}
 
 command -v compute-sanitizer >/dev/null || export PATH=$PATH:/usr/local/cuda/bin
 if command -v nvidia-smi >/dev/null; then
@@ -108,9 +116,13 @@ for what in "$@"; do
     start=$SECONDS
     if [ "$what" != tests ]; then
       sanitize -k f32 &
-      PRIORMAP_TAICHI_PROFILE=1 compile_kernels --training staged >"$logs/compile_staged_profile.txt" 2>&1 &
+      if [ "$STAGED_PROFILE" = 1 ]; then
+        PRIORMAP_TAICHI_PROFILE=1 compile_kernels --training staged >"$logs/compile_staged_profile.txt" 2>&1 &
+      fi
       compile_kernels --training staged >"$logs/compile_staged.txt" 2>&1 &
-      compile_kernels --training staged --model background >"$logs/compile_staged_background.txt" 2>&1 &
+      if [ "$MAPPER_BEFORE" = 1 ]; then
+        compile_kernels --training staged --model background >"$logs/compile_staged_background.txt" 2>&1 &
+      fi
       for shape in $FUSED_SHAPES; do
         compile_kernels --training fused --block-threads "${shape%x*}" --block-rays "${shape#*x}" \
           >"$logs/compile_fused_$shape.txt" 2>&1 &
@@ -139,16 +151,27 @@ for what in "$@"; do
     sanitize
     ;;
   bench)
-    for objects in 10 50 100; do
+    for objects in $BENCH_OBJECTS; do
       kernels_bench "fused_$objects" --objects "$objects" --training fused
     done
     for shape in $FUSED_SHAPES; do
       kernels_bench "fused_50_$shape" --objects 50 --training fused --block-threads "${shape%x*}" \
         --block-rays "${shape#*x}"
     done
-    PRIORMAP_TAICHI_PROFILE=1 kernels_bench staged_50_profile --objects 50 --training staged
-    time_it "warp benchmark" "$logs/warp.txt" 200 python tools/benchmark.py warp --backend gpu
-    tail -6 "$logs/warp.txt" | indent
+    if [ "$STAGED_PROFILE" = 1 ]; then
+      PRIORMAP_TAICHI_PROFILE=1 kernels_bench staged_50_profile --objects 50 --training staged
+    else
+      kernels_bench staged_50 --objects 50 --training staged
+    fi
+    if [ "$WARP_BENCH" = 1 ]; then
+      time_it "warp benchmark" "$logs/warp.txt" 200 python tools/benchmark.py warp --backend gpu
+      tail -6 "$logs/warp.txt" | indent
+    fi
+    ;;
+  scaling)
+    for objects in 10 100; do
+      kernels_bench "fused_$objects" --objects "$objects" --training fused
+    done
     ;;
   mapper)
     for objects in $MAPPER_OBJECTS; do
@@ -158,10 +181,12 @@ for what in "$@"; do
     done
     # "before": the staged pass and synchronising uploads (the code paths the mapper used before
     # issue 12)
-    time_it "mapper 50 objects, staged pass + synchronising uploads" "$logs/mapper_50_before.txt" 240 \
-      env PRIORMAP_TRAINING_PASS=staged PRIORMAP_SYNC_UPLOADS=1 python tools/benchmark.py mapper --backend gpu \
-      --synthetic-objects 50 --frames 16 --warmup 4 --json "$logs/mapper_50_before.json"
-    grep -E "^\| |samples/s" "$logs/mapper_50_before.txt" | indent
+    if [ "$MAPPER_BEFORE" = 1 ]; then
+      time_it "mapper 50 objects, staged pass + synchronising uploads" "$logs/mapper_50_before.txt" 240 \
+        env PRIORMAP_TRAINING_PASS=staged PRIORMAP_SYNC_UPLOADS=1 python tools/benchmark.py mapper --backend gpu \
+        --synthetic-objects 50 --frames 16 --warmup 4 --json "$logs/mapper_50_before.json"
+      grep -E "^\| |samples/s" "$logs/mapper_50_before.txt" | indent
+    fi
     ;;
   e2e)
     backend=${E2E_BACKEND:-gpu}
