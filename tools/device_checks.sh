@@ -35,6 +35,9 @@ export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache}
 if [ -f device_cache/kernel_cache.tar.xz ] && [ ! -d "$TI_OFFLINE_CACHE_FILE_PATH" ]; then
   tar -C /tmp -xJf device_cache/kernel_cache.tar.xz
 fi
+if [ -f /tmp/priormap_training_pass ] && [ -z "${PRIORMAP_TRAINING_PASS:-}" ]; then
+  export PRIORMAP_TRAINING_PASS=$(cat /tmp/priormap_training_pass)  # decided by an earlier call
+fi
 summary="$out/summary.txt"
 touch "$summary"
 note() { echo "$*" | tee -a "$summary"; }
@@ -66,11 +69,12 @@ sanitize() {
     -p no:cacheprovider tests/kernels/test_taichi_fused_cuda.py "$@"
   grep -E "ERROR SUMMARY|passed|failed|Invalid|rror" "$log" | head -8 | indent
 }
-run_tests() {  # the Taichi CUDA kernel tests and the Warp CUDA parity tests, in parallel processes
+run_tests() {  # the Taichi CUDA kernel tests (and, run alone, the fused pass's and Warp's), in parallel
   local taichi="tests/kernels/test_taichi_forward.py tests/kernels/test_taichi_backward.py
-    tests/kernels/test_taichi_render.py tests/kernels/test_sampler.py tests/kernels/test_taichi_adamw.py"
+    tests/kernels/test_taichi_render.py tests/kernels/test_sampler.py tests/kernels/test_taichi_adamw.py
+    tests/kernels/test_taichi_runtime.py"
   if python -c "import xdist" 2>/dev/null; then
-    timeout 560 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q -p no:cacheprovider -n 10 $taichi \
+    timeout 560 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q -p no:cacheprovider -n 12 $taichi \
       >"$logs/tests_taichi.txt" 2>&1 &
   else
     for file in $taichi; do
@@ -78,13 +82,13 @@ run_tests() {  # the Taichi CUDA kernel tests and the Warp CUDA parity tests, in
         >"$logs/tests_$(basename "$file" .py).txt" 2>&1 &
     done
   fi
-  # the shared-memory build of the fused pass (f32 runs under the sanitizer), in a process of its own
-  timeout 560 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q -p no:cacheprovider \
-    tests/kernels/test_taichi_fused_cuda.py -k f64 >"$logs/tests_fused_cuda_f64.txt" 2>&1 &
-  timeout 300 python -m pytest -q -p no:cacheprovider tests/kernels/test_warp_culling.py \
-    tests/kernels/test_warp_marching_cubes.py tests/kernels/test_warp_pointcloud.py \
-    tests/kernels/test_warp_reprojection.py -k "matches_reference or sphere" >"$logs/tests_warp.txt" 2>&1 &
-  wait
+  if [ "$what" = tests ]; then
+    timeout 560 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q -p no:cacheprovider \
+      tests/kernels/test_taichi_fused_cuda.py >"$logs/tests_fused_cuda.txt" 2>&1 &
+    timeout 300 python -m pytest -q -p no:cacheprovider tests/kernels/test_warp_culling.py \
+      tests/kernels/test_warp_marching_cubes.py tests/kernels/test_warp_pointcloud.py \
+      tests/kernels/test_warp_reprojection.py -k "matches_reference or sphere" >"$logs/tests_warp.txt" 2>&1 &
+  fi
 }
 split_big() {  # a file comes back from the device only if <= 16 MiB: cut larger ones into parts
   if [ -f "$1" ] && [ "$(stat -c %s "$1")" -gt 15000000 ]; then
@@ -95,6 +99,52 @@ split_big() {  # a file comes back from the device only if <= 16 MiB: cut larger
 # shapes (threads x rays) beside the default, mapper object counts, the "before" mapper run, and
 # the kernel profile of the staged pass (compiled apart: the profiler is part of Taichi's cache key)
 BENCH_OBJECTS=${BENCH_OBJECTS-"10 50 100"}
+compile_jobs() {  # background jobs that compile (and cache) what bench, mapper and e2e run
+  if [ "$STAGED_PROFILE" = 1 ]; then
+    PRIORMAP_TAICHI_PROFILE=1 compile_kernels --training staged >"$logs/compile_staged_profile.txt" 2>&1 &
+  fi
+  compile_kernels --training staged >"$logs/compile_staged.txt" 2>&1 &
+  if [ "$MAPPER_BEFORE" = 1 ]; then
+    compile_kernels --training staged --model background >"$logs/compile_staged_background.txt" 2>&1 &
+  fi
+  for shape in $FUSED_SHAPES; do
+    compile_kernels --training fused --block-threads "${shape%x*}" --block-rays "${shape#*x}" \
+      >"$logs/compile_fused_$shape.txt" 2>&1 &
+  done
+  # the mapper's kernels (objects), its background model's training pass in a process of its own,
+  # and the point queries of meshing (e2e)
+  echo '{"background": {"enabled": false}}' >/tmp/no_background.json
+  timeout 400 python tools/benchmark.py mapper --backend gpu --synthetic-objects 4 --frames 2 --warmup 1 \
+    --config /tmp/no_background.json >"$logs/compile_mapper.txt" 2>&1 &
+  compile_kernels --model background >"$logs/compile_background.txt" 2>&1 &
+  timeout 400 python -c '
+import numpy as np
+from kernels.taichi import runtime
+runtime.init("gpu")
+from engine.config import BackgroundConfig
+from kernels.spec import ModelSpec
+from kernels.taichi.field import build_kernels
+from kernels.taichi.params import ObjectModels
+for spec in (ModelSpec(), BackgroundConfig().spec(ModelSpec())):
+    models = ObjectModels(spec, runtime.dtype("f32"), capacity=1)
+    models.initialise([0], seed=0)
+    print(build_kernels(spec, runtime.dtype("f32")).query_points(models, np.zeros((8, 3)), 0, True)[0].shape)
+' >"$logs/compile_queries.txt" 2>&1 &
+  timeout 300 python -m pytest -q -p no:cacheprovider tests/kernels/test_warp_culling.py \
+    tests/kernels/test_warp_marching_cubes.py tests/kernels/test_warp_pointcloud.py \
+    tests/kernels/test_warp_reprojection.py -k "matches_reference or sphere" >"$logs/tests_warp.txt" 2>&1 &
+}
+decide_pass() {  # the training pass the rest of this machine's visit uses (kept in /tmp for later calls)
+  if grep -q "ERROR SUMMARY: 0 errors" "$logs/memcheck_fused.txt" && grep -q " passed" "$logs/memcheck_fused.txt" \
+     && ! grep -q "failed" "$logs/memcheck_fused.txt" && grep -q " passed" "$logs/tests_fused_cuda_f64.txt" \
+     && ! grep -q "failed" "$logs/tests_fused_cuda_f64.txt"; then
+    echo fused >/tmp/priormap_training_pass
+  else
+    echo staged >/tmp/priormap_training_pass
+  fi
+  export PRIORMAP_TRAINING_PASS=$(cat /tmp/priormap_training_pass)
+  note "training pass for the rest of the visit: $PRIORMAP_TRAINING_PASS (fused only if its CUDA tests and memcheck pass)"
+}
 FUSED_SHAPES=${FUSED_SHAPES-"128x4 64x2"}
 MAPPER_OBJECTS=${MAPPER_OBJECTS-"50 10"}
 MAPPER_BEFORE=${MAPPER_BEFORE-1}
@@ -116,28 +166,12 @@ for what in "$@"; do
     start=$SECONDS
     if [ "$what" != tests ]; then
       sanitize -k f32 &
-      if [ "$STAGED_PROFILE" = 1 ]; then
-        PRIORMAP_TAICHI_PROFILE=1 compile_kernels --training staged >"$logs/compile_staged_profile.txt" 2>&1 &
-      fi
-      compile_kernels --training staged >"$logs/compile_staged.txt" 2>&1 &
-      if [ "$MAPPER_BEFORE" = 1 ]; then
-        compile_kernels --training staged --model background >"$logs/compile_staged_background.txt" 2>&1 &
-      fi
-      for shape in $FUSED_SHAPES; do
-        compile_kernels --training fused --block-threads "${shape%x*}" --block-rays "${shape#*x}" \
-          >"$logs/compile_fused_$shape.txt" 2>&1 &
-      done
-      # the mapper's kernels, its background model's training pass in a process of its own
-      echo '{"background": {"enabled": false}}' >/tmp/no_background.json
-      timeout 400 python tools/benchmark.py mapper --backend gpu --synthetic-objects 4 --frames 2 --warmup 1 \
-        --config /tmp/no_background.json >"$logs/compile_mapper.txt" 2>&1 &
-      compile_kernels --model background >"$logs/compile_background.txt" 2>&1 &
-    fi
-    if [ "$what" = compile ]; then  # the fused pass's f64 CUDA test (f32 runs under the sanitizer)
       timeout 560 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q -p no:cacheprovider \
         tests/kernels/test_taichi_fused_cuda.py -k f64 >"$logs/tests_fused_cuda_f64.txt" 2>&1 &
-    else
-      run_tests &
+      compile_jobs
+    fi
+    if [ "$what" != compile ]; then
+      run_tests
     fi
     wait
     unset PRIORMAP_TAICHI_MEMORY_FRACTION
@@ -146,6 +180,7 @@ for what in "$@"; do
     for log in "$logs"/tests_*.txt; do
       [ -f "$log" ] && echo "$(basename "$log" .txt): $(grep -E "passed|failed|error" "$log" | tail -1)"
     done | indent
+    [ "$what" != tests ] && decide_pass
     ;;
   sanitize)
     sanitize
