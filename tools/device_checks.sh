@@ -29,7 +29,7 @@
 # mujoco-core, pyopengl for cp312) and e2e/gl/*.deb (libEGL & co), made by e2e-pack.
 # A visit (README, Benchmarks, GPU path): call 1 carry .device/1 `bash .device/1/stage.sh`; call 2
 # at once carry .device/2 `bash .device/2/stage.sh && bash tools/device_checks.sh compile bench
-# scaling mapper`; call 3 while warm carry device_cache `bash tools/device_checks.sh e2e`; call 4
+# mapper scaling`; call 3 while warm carry device_cache `bash tools/device_checks.sh e2e`; call 4
 # `bash tools/device_checks.sh tests` if device time is left. Each call must end within 600 s.
 # E2E_BACKEND=cpu E2E_FRAMES=4 E2E_PRESET=fast rehearse the e2e path on the CPU machine.
 set -uo pipefail
