@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from engine.backend import select
-from engine.config import MapperConfig
+from engine.config import BackgroundConfig, MapperConfig
 from engine.training import ModelGroup, print_kernel_profile, sync
 from kernels.host import synthetic_batch
 from kernels.spec import ModelSpec, mlp_layer_offsets
@@ -44,6 +44,12 @@ def parse(argv):
     parser.add_argument("--training", choices=("default", "fused", "staged"), default="default",
                         help="training pass: build_kernels' default (fused on CPU for object-size MLPs, "
                              "staged on CUDA) or either one")
+    parser.add_argument("--model", choices=("object", "background"), default="object",
+                        help="model spec: the paper's object model, or the mapper's default background model")
+    parser.add_argument("--block-threads", type=int, default=None,
+                        help="fused pass: threads per block (count; default: build_kernels' default)")
+    parser.add_argument("--block-rays", type=int, default=None,
+                        help="fused pass: rays one block trains per pass (count; default: build_kernels' default)")
     return parser.parse_args(argv)
 
 
@@ -53,10 +59,13 @@ def main(argv) -> int:
         raise SystemExit("--objects, --rays and --repeats must be >= 1")
     select(args.backend, warp=False)
     spec = ModelSpec()
+    if args.model == "background":
+        spec = BackgroundConfig().spec(spec)
     rng = np.random.default_rng(args.seed)
     fused = {"default": None, "fused": True, "staged": False}[args.training]
     group = ModelGroup(spec, args.dtype, args.rays, capacity=args.objects,
-                       kernel_options={"mlp_block": args.mlp_block, "fused_training": fused})
+                       kernel_options={"mlp_block": args.mlp_block, "fused_training": fused,
+                                       "block_threads": args.block_threads, "block_rays": args.block_rays})
     models, kernels = group.models, group.kernels
     slots = np.arange(args.objects)
     models.initialise(slots, seed=args.seed)
@@ -90,7 +99,9 @@ def main(argv) -> int:
     floor = samples * flop / FP32_FLOOR_FLOPS
     print(f"backend {args.backend}  dtype {args.dtype}  objects {args.objects}  rays/object {args.rays}  "
           f"samples/ray {spec.samples_per_ray}  samples/step {samples}  "
-          f"training pass {'fused' if kernels.fused_training else 'staged'}")
+          f"training pass {'fused' if kernels.fused_training else 'staged'}"
+          + (f" (block {kernels.plan.threads} threads x {kernels.plan.rays} rays, {kernels.plan.size * (4 if args.dtype == 'f32' else 8)} B of block memory)"
+             if kernels.fused_training else ""))
     print(f"first step (compile or cache load + run): {first:.2f} s")
     print(f"FLOP per sample (MLP fwd+bwd, 2/MAC): {flop}")
     print(f"ms per step (train_step + AdamW, median of {args.repeats}): {median * 1e3:.2f}  "
