@@ -65,7 +65,7 @@ def cube_transform(lower, upper, rotation=None, translation=None) -> np.ndarray:
     """3x4 similarity [A | b] mapping the box's bounding cube to [0, 1]^3.
 
     The cube has the box's longest side and the box's centre, so grid cells stay cubic (a
-    similarity, DESIGN §2) and rotated library objects compose with it cleanly.
+    similarity; docs/conventions.md) and rotated library objects compose with it cleanly.
     x_cube = (R x_world + t - corner) / side.
     """
     lower = np.asarray(lower, np.float64)

@@ -1,7 +1,7 @@
 """`scene.glb`: a run's meshes as one glTF binary scene, for Blender, web viewers and other tools.
 
 One node per object, `obj_<id>_<class>` (`obj_<id>_unknown` where the dataset names no class),
-plus `background`, vertex colours kept (glTF COLOR_0). The world is z-up (DESIGN §2) and glTF is
+plus `background`, vertex colours kept (glTF COLOR_0). The world is z-up (docs/conventions.md) and glTF is
 y-up, so every node hangs under one node `world_z_up` that rotates z-up into y-up: the vertices
 stay in world coordinates, and a glTF viewer shows the floor as the floor.
 """

@@ -4,7 +4,7 @@ A step = train_step (forward, compositing, losses, backward, MLP weight-gradient
 launch) + AdamW (one launch), timed with ti.sync after warm-up; the median over repeats is shown.
 FLOP per sample count the MLP multiply-adds of forward + backward (input and weight gradients,
 x2 FLOP per MAC); the floor is that FLOP count at FP32_FLOOR_FLOPS (an H100's ~60 TFLOP/s of
-non-tensor fp32, DESIGN §5).
+non-tensor fp32).
 """
 import argparse
 import os
@@ -20,7 +20,7 @@ from kernels.spec import ModelSpec, mlp_layer_offsets
 from kernels.taichi.field import as_ndarray
 
 FP32_FLOOR_FLOPS = 60e12
-"""Peak non-tensor fp32 rate used for the floor (H100 SXM: ~67 TFLOP/s; 60 as in DESIGN §5)."""
+"""Peak non-tensor fp32 rate used for the floor (H100 SXM: ~67 TFLOP/s; 60 used here, rounded down)."""
 
 
 def flop_per_sample(spec: ModelSpec) -> int:

@@ -270,7 +270,7 @@ def test_background_model_config_is_validated(background, message):
 
 def test_background_model_defaults():
     config = load_config()
-    assert config.background.model == "grid"  # see the README, Online mapping: measured choice
+    assert config.background.model == "grid"  # see docs/mapping.md, Background model: measured choice
     spec = load_config(background={"model": "mlp"}).background.spec(config.model.spec(14))
     assert (spec.encoding, spec.frequencies, spec.geometry_hidden) == ("frequency", 6, (128, 128, 128, 128))
     grid = config.background.spec(config.model.spec(14))
