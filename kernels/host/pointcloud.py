@@ -116,11 +116,10 @@ def pack_keys(keys: np.ndarray) -> np.ndarray:
     return (keys[:, 0] + offset) | ((keys[:, 1] + offset) << 21) | ((keys[:, 2] + offset) << 42)
 
 
-def large_components(keys: np.ndarray, min_fraction: float) -> np.ndarray:
-    """[N] bool: voxel belongs to a 26-connected component with >= min_fraction of the largest's size."""
+def sorted_neighbour_pairs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (a, b) of 26-neighbouring voxels among `keys` (each pair once), found by
+    binary search in the sorted packed keys."""
     count = len(keys)
-    if count == 0 or min_fraction <= 0:
-        return np.ones(count, bool)
     packed = pack_keys(keys)
     order = np.argsort(packed)
     sorted_keys = packed[order]
@@ -131,13 +130,18 @@ def large_components(keys: np.ndarray, min_fraction: float) -> np.ndarray:
         found = sorted_keys[position] == target
         first.append(np.flatnonzero(found))
         second.append(order[position[found]])
-    a, b = np.concatenate(first), np.concatenate(second)
+    return np.concatenate(first), np.concatenate(second)
+
+
+def union_roots(a: np.ndarray, b: np.ndarray, count: int) -> np.ndarray:
+    """[count] smallest index of each node's connected component, for the edges (a[i], b[i]):
+    a vectorised union-find (hook both roots onto the smaller, then compress every path)."""
     parent = np.arange(count)
     while True:
         root_a, root_b = parent[a], parent[b]
         differ = root_a != root_b
         if not differ.any():
-            break
+            return parent
         smaller = np.minimum(root_a, root_b)[differ]
         np.minimum.at(parent, root_a[differ], smaller)
         np.minimum.at(parent, root_b[differ], smaller)
@@ -146,6 +150,14 @@ def large_components(keys: np.ndarray, min_fraction: float) -> np.ndarray:
             if np.array_equal(compressed, parent):
                 break
             parent = compressed
+
+
+def large_components(keys: np.ndarray, min_fraction: float) -> np.ndarray:
+    """[N] bool: voxel belongs to a 26-connected component with >= min_fraction of the largest's size."""
+    count = len(keys)
+    if count == 0 or min_fraction <= 0:
+        return np.ones(count, bool)
+    parent = union_roots(*sorted_neighbour_pairs(keys), count)
     sizes = np.bincount(parent, minlength=count)
     return sizes[parent] >= min_fraction * sizes.max()
 

@@ -29,8 +29,9 @@ from kernels.host.pointcloud import (
     VoxelCloud,
     accepted_voxels,
     check_object_frame,
-    pack_keys,
     sort_cloud,
+    sorted_neighbour_pairs,
+    union_roots,
 )
 from kernels.warp.camera import backproject_pixel, intrinsics_argument, pose_arguments
 
@@ -464,31 +465,8 @@ def component_roots(keys: np.ndarray) -> np.ndarray:
             found = other >= 0
             first.append(np.flatnonzero(found))
             second.append(other[found])
-    else:
-        packed = pack_keys(keys)
-        order = np.argsort(packed)
-        sorted_keys = packed[order]
-        for offset in NEIGHBOUR_OFFSETS[:13]:
-            target = pack_keys(keys + offset)
-            position = np.minimum(np.searchsorted(sorted_keys, target), count - 1)
-            found = sorted_keys[position] == target
-            first.append(np.flatnonzero(found))
-            second.append(order[position[found]])
-    a, b = np.concatenate(first), np.concatenate(second)
-    parent = np.arange(count)
-    while True:
-        root_a, root_b = parent[a], parent[b]
-        differ = root_a != root_b
-        if not differ.any():
-            return parent
-        smaller = np.minimum(root_a, root_b)[differ]
-        np.minimum.at(parent, root_a[differ], smaller)
-        np.minimum.at(parent, root_b[differ], smaller)
-        while True:  # path compression until every node points at its root
-            compressed = parent[parent]
-            if np.array_equal(compressed, parent):
-                break
-            parent = compressed
+        return union_roots(np.concatenate(first), np.concatenate(second), count)
+    return union_roots(*sorted_neighbour_pairs(keys), count)
 
 
 class ObjectClouds:
