@@ -13,6 +13,8 @@
 #   tests    Taichi CUDA kernel tests (pytest-xdist if there, else one process per file), the
 #            fused pass's f64 CUDA test, Warp CUDA parity tests
 #   sanitize the fused pass's CUDA test under compute-sanitizer --tool memcheck
+#   quick    one short call with Taichi only: the fused pass's CUDA tests (memcheck f32, f64) while
+#            both passes compile, then the K = 50 step of each
 #   bench    kernel benchmark K = 10, 50, 100 (R = 9600) fused, K = 50 staged (kernel profile)
 #            and fused block shapes; the Warp benchmark
 #   scaling  kernel benchmark K = 10 and 100 (fused)
@@ -188,6 +190,30 @@ for what in "$@"; do
       [ -f "$log" ] && echo "$(basename "$log" .txt): $(grep -E "passed|failed|error" "$log" | tail -1)"
     done | indent
     [ "$what" != tests ] && decide_pass
+    ;;
+  quick)
+    # A visit of one call (Taichi only, ~7 min): the fused pass's CUDA tests (f32 under memcheck,
+    # f64) run while the two training passes compile, then the paper-size step of each is timed
+    # (the tests may still hold the card: the timings are an upper bound, said in the summary).
+    export PRIORMAP_TAICHI_MEMORY_FRACTION=0.03
+    start=$SECONDS
+    sanitize -k f32 &
+    timeout 380 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q -p no:cacheprovider \
+      tests/kernels/test_taichi_fused_cuda.py -k f64 >"$logs/tests_fused_cuda_f64.txt" 2>&1 &
+    compile_kernels --training fused >"$logs/compile_fused.txt" 2>&1 &
+    fused_compile=$!
+    compile_kernels --training staged >"$logs/compile_staged.txt" 2>&1 &
+    staged_compile=$!
+    wait "$fused_compile" "$staged_compile"
+    unset PRIORMAP_TAICHI_MEMORY_FRACTION
+    note "compiled both passes: $((SECONDS - start)) s; tests still running: $(jobs -r | wc -l)"
+    kernels_bench fused_50 --objects 50 --training fused
+    kernels_bench staged_50 --objects 50 --training staged
+    wait
+    for log in "$logs"/tests_*.txt; do
+      [ -f "$log" ] && echo "$(basename "$log" .txt): $(grep -E "passed|failed|error" "$log" | tail -1)"
+    done | indent
+    decide_pass
     ;;
   sanitize)
     sanitize
