@@ -15,7 +15,7 @@ DEMO_FRAMES ?= 60
 DEMO_DATA   ?= data/$(DEMO_PRESET)
 DEMO_RUN    ?= runs/$(DEMO_PRESET)
 
-.PHONY: setup system-packages demo test
+.PHONY: setup system-packages demo test test-fast
 setup: system-packages $(VENV)/.installed
 
 system-packages:
@@ -38,4 +38,7 @@ demo: setup
 	@echo "scene: $(DEMO_DATA)   reconstruction and evaluation: $(DEMO_RUN)"
 
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
+
+test-fast: setup
+	$(PY) -m pytest -q --durations=15 -m "not slow" tests
