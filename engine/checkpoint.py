@@ -44,7 +44,8 @@ def save(path: str | os.PathLike, arrays: dict, header: dict) -> None:
     flat = flatten(arrays)
     flat[_HEADER] = np.frombuffer(json.dumps({"version": FORMAT_VERSION, **header}).encode(), np.uint8)
     np.savez(buffer, **flat)
-    write_bytes(path, buffer.getvalue())
+    # the old checkpoint stays until the new one is complete, so its size is needed free on top
+    write_bytes(path, buffer.getvalue(), what="the checkpoint (the previous one is kept until it is complete)")
 
 
 def load(path: str | os.PathLike) -> tuple[dict, dict]:
@@ -54,11 +55,12 @@ def load(path: str | os.PathLike) -> tuple[dict, dict]:
     try:
         with np.load(path, allow_pickle=False) as data:
             flat = {name: data[name] for name in data.files}
-    except (OSError, ValueError) as error:
-        raise CheckpointError(f"{path}: unreadable checkpoint ({error})") from error
+    except Exception as error:  # noqa: BLE001 - numpy/zipfile raise OSError, ValueError, BadZipFile, EOFError...
+        raise CheckpointError(f"{path}: unreadable checkpoint, truncated or corrupt ({type(error).__name__}: "
+                              f"{error})") from None
     if _HEADER not in flat:
         raise CheckpointError(f"{path}: not a priormap checkpoint (no header)")
-    header = json.loads(flat.pop(_HEADER).tobytes().decode())
+    header = _decode_header(path, flat.pop(_HEADER))
     if header.get("version") != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format {header.get('version')}, expected {FORMAT_VERSION}")
     return unflatten(flat), header
@@ -69,9 +71,20 @@ def read_header(path: str | os.PathLike) -> dict:
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
-            raw = data[_HEADER].tobytes() if _HEADER in data.files else None
-    except (OSError, ValueError) as error:
-        raise CheckpointError(f"{path}: unreadable checkpoint ({error})") from error
+            raw = data[_HEADER] if _HEADER in data.files else None
+    except Exception as error:  # noqa: BLE001 - as in load()
+        raise CheckpointError(f"{path}: unreadable checkpoint, truncated or corrupt ({type(error).__name__}: "
+                              f"{error})") from None
     if raw is None:
         raise CheckpointError(f"{path}: not a priormap checkpoint (no header)")
-    return json.loads(raw.decode())
+    return _decode_header(path, raw)
+
+
+def _decode_header(path: Path, raw: np.ndarray) -> dict:
+    try:
+        header = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, ValueError) as error:
+        raise CheckpointError(f"{path}: corrupt checkpoint header ({error})") from None
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path}: corrupt checkpoint header (not a JSON object)")
+    return header

@@ -554,7 +554,10 @@ def load_config(source: str | os.PathLike | dict | None = None, preset: str | No
                 raise ConfigError(f"{where}: file not found") from error
             except json.JSONDecodeError as error:
                 raise ConfigError(f"{where}: not valid JSON ({error})") from error
-            source = source.get("mapper", source)
+            except (OSError, UnicodeDecodeError) as error:
+                raise ConfigError(f"{where}: cannot read ({getattr(error, 'strerror', None) or error})") from error
+            if isinstance(source, dict):
+                source = source.get("mapper", source)
         config = _merge(MapperConfig, config, source, where)
     if overrides:
         config = _merge(MapperConfig, config, overrides, "overrides")
@@ -600,6 +603,10 @@ def validate(config: MapperConfig) -> None:
     for name, value in positive.items():
         if value <= 0:
             raise ConfigError(f"{name}: must be positive, got {value}")
+    for name, value in (("checkpoint.every_n_frames", config.checkpoint.every_n_frames),
+                        ("meshing.every_n_frames", config.meshing.every_n_frames)):
+        if value < 0:
+            raise ConfigError(f"{name}: must be 0 (never) or a positive number of frames, got {value}")
     priors = config.priors
     if priors.mode not in ("auto", "gt"):
         raise ConfigError(f"priors.mode: must be 'auto' or 'gt', got {priors.mode!r}")

@@ -22,7 +22,7 @@ from engine.library.store import LibraryError
 from engine.meshing import extract_mesh
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.objects import ObjectRecord
-from engine.preprocess import clean_frame
+from engine.preprocess import background_by_class, clean_frame
 from engine.priors import ObjectPriors, load_entries
 from engine.training import ModelGroup, RayDraw, sync
 from kernels.taichi.resample import resample_grids
@@ -42,13 +42,16 @@ class Mapper:
     capabilities = Capabilities(resume=True, mesh_snapshots=True)
 
     def __init__(self, config: MapperConfig, intrinsics, height: int, width: int, warp_device: str = "cpu",
-                 class_names: dict | None = None, ground_truth=None, library_entries: list | None = None):
+                 class_names: dict | None = None, ground_truth=None, library_entries: list | None = None,
+                 background_classes=()):
         """class_names: class id -> category (retrieval compares entries of the object's category);
+        background_classes: class ids whose instances are background (as the TSDF baseline treats them);
         ground_truth: the dataset's scene.json objects (priors.mode 'gt'); library_entries: the
         library's entries (default: loaded from config.priors.library)."""
         self.config = config
         self.intrinsics = intrinsics
         self.height, self.width = height, width
+        self.background_classes = frozenset(int(c) for c in background_classes)
         sampling = config.sampling
         spec = config.model.spec(sampling.samples_per_ray)
         self.objects_group = ModelGroup(spec, config.dtype, sampling.rays_per_object,
@@ -183,8 +186,9 @@ class Mapper:
         frame_index = self.frames_seen
         timings = {}
         start = time.perf_counter()
-        depth, instance = clean_frame(np.asarray(frame.depth, np.float32), np.asarray(frame.instance, np.int32),
-                                      config.preprocess)
+        instance = background_by_class(np.asarray(frame.instance, np.int32), getattr(frame, "semantic", None),
+                                       self.background_classes)
+        depth, instance = clean_frame(np.asarray(frame.depth, np.float32), instance, config.preprocess)
         rgb_u8 = np.clip(np.rint(np.asarray(frame.rgb, np.float32) * 255.0), 0, 255).astype(np.uint8)
         timings["data"] = (time.perf_counter() - start) * 1e3
 
@@ -363,7 +367,8 @@ def create(config: MapperConfig, sequence, warp_device: str = "cpu") -> Mapper:
     """The mapper of method 'ours' for an `engine.datasets` sequence."""
     try:
         return Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
-                      warp_device=warp_device, class_names=sequence.class_names, ground_truth=sequence.objects)
+                      warp_device=warp_device, class_names=sequence.class_names, ground_truth=sequence.objects,
+                      background_classes=sequence.background_classes)
     except LibraryError as error:
         raise MethodError(f"object priors: {error}") from None
 

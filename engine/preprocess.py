@@ -5,6 +5,25 @@ from scipy import ndimage
 from engine.config import PreprocessConfig
 
 
+def background_by_class(instance: np.ndarray, semantic: np.ndarray | None, background_classes) -> np.ndarray:
+    """`instance` with every instance whose (majority) class is a background class relabelled 0:
+    vMAP's Replica labels give floor and walls instance ids, and the class decides they are
+    background. Unchanged (the same array) when there is nothing to relabel."""
+    if semantic is None or not background_classes:
+        return instance
+    background_classes = np.fromiter((int(c) for c in background_classes), np.int64)
+    relabelled = None
+    for instance_id in np.unique(instance):
+        if instance_id == 0:
+            continue
+        mask = instance == instance_id
+        if np.isin(np.bincount(semantic[mask].astype(np.int64)).argmax(), background_classes):
+            if relabelled is None:
+                relabelled = instance.copy()
+            relabelled[mask] = 0
+    return instance if relabelled is None else relabelled
+
+
 def clean_frame(depth: np.ndarray, instance: np.ndarray, config: PreprocessConfig):
     """Return (depth, instance) with outlier depths of each object zeroed and masks eroded.
 

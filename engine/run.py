@@ -21,7 +21,6 @@ Run folder:
 """
 import dataclasses
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -32,18 +31,17 @@ from engine import checkpoint as checkpoints
 from kernels.common.atomic_io import write_json, write_text, write_with
 from engine.backend import select
 from engine.config import MapperConfig, to_dict
+from engine import run_folder
 from engine.datasets import open_sequence
+from engine.datasets.checks import check_inputs
 from engine.datasets.instance_names import instance_class_names
 from engine.meshing import scene_mesh
 from engine.methods.base import MethodError, method_info
+from engine.run_folder import RunError
 from engine.run_plots import plot_run
 from engine.scene_export import write_scene_glb
 from engine.viewer import object_boxes
 
-
-
-class RunError(RuntimeError):
-    """A run cannot start or resume as asked (the message says why and what to do)."""
 
 
 @dataclasses.dataclass
@@ -59,9 +57,20 @@ def _write_mesh(path: Path, mesh: trimesh.Trimesh) -> None:
 
 
 def _resolved(config: MapperConfig, sequence, method: str, frames: int, layout: str) -> dict:
-    return {"method": method, "seed": config.seed, "backend": config.backend,
-            "dataset": {"path": str(sequence.path), "layout": layout, "frames": frames},
+    dataset = {"path": str(sequence.path), "layout": layout, "frames": frames, **run_folder.provenance(sequence.path)}
+    return {"method": method, "seed": config.seed, "backend": config.backend, "dataset": dataset,
             "mapper": to_dict(config)}
+
+
+def _same_run(previous: dict, resolved: dict) -> bool:
+    """Whether a saved config.json is this invocation's (a run saved before provenance was recorded
+    is compared without it)."""
+    current = json.loads(json.dumps(resolved))
+    if isinstance(previous.get("dataset"), dict):
+        for key in run_folder.provenance(Path(".")):
+            if key not in previous["dataset"]:
+                current["dataset"].pop(key, None)
+    return previous == current
 
 
 def _progress(total: int, enabled: bool):
@@ -81,11 +90,14 @@ def _summary(per_frame: list[dict]) -> dict:
 
 
 def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours", frames: int | None = None,
-                resume: bool = False, layout: str = "auto", intrinsics=None, progress: bool = True,
-                log=print, recorder=None) -> RunResult:
+                resume: bool = False, overwrite: bool = False, layout: str = "auto", intrinsics=None,
+                progress: bool = True, log=print, recorder=None, check_frames: str = "headers") -> RunResult:
     """Run `method` (a registered name, engine.methods.base) over the first `frames` frames of
     `dataset` into the run folder `out_dir` (module docstring); `resume` continues an interrupted
-    run of a method that checkpoints. RunError when the run cannot start or resume as asked.
+    run of a method that checkpoints, `overwrite` replaces an earlier run in `out_dir` (a folder
+    that is not a run folder is never written into: engine.run_folder). RunError when the run cannot
+    start or resume as asked. `check_frames`: how every frame's files are checked before the run
+    starts ('headers': sizes, dtypes and PNG headers; 'full': every image decoded; 'none').
 
     recorder: an engine.viewer.RunRecorder fed every frame (None: nothing is logged); the caller opens
     and closes it."""
@@ -95,26 +107,44 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
         raise RunError(str(error)) from None
     capabilities = info.capabilities
     out_dir = Path(out_dir)
+    if resume and not capabilities.resume:
+        raise RunError(f"--resume is not supported by --method {method} ({capabilities.no_resume_reason})")
+    run_folder.check_target(out_dir, resume=resume, overwrite=overwrite)  # before reading any input
     sequence = open_sequence(dataset, layout=layout, intrinsics=intrinsics)
     total = len(sequence) if frames is None else min(int(frames), len(sequence))
     if total <= 0:
         raise RunError(f"{sequence.path}: no frames to reconstruct (--frames {frames})")
+    check_inputs(sequence, total, mode=check_frames)
     resolved = _resolved(config, sequence, method, total, sequence.layout)
+    backend = select(config.backend)  # before writing anything: a missing GPU leaves no half run behind
+    with run_folder.locked(out_dir):
+        run_folder.check_target(out_dir, resume=resume, overwrite=overwrite)  # again, now that no one else writes
+        return _run(info, sequence, out_dir, config, resolved, backend, method=method, total=total, resume=resume,
+                    progress=progress, log=log, recorder=recorder)
+
+
+def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, backend, *, method: str, total: int,
+         resume: bool, progress: bool, log, recorder) -> RunResult:
+    capabilities = info.capabilities
     checkpoint_path = out_dir / "checkpoint.npz"
     if resume:
-        if not capabilities.resume:
-            raise RunError(f"--resume is not supported by --method {method} ({capabilities.no_resume_reason})")
         saved_config = out_dir / "config.json"
         if not saved_config.exists() or not checkpoint_path.exists():
             raise RunError(f"{out_dir}: nothing to resume (need config.json and checkpoint.npz)")
-        previous = json.loads(saved_config.read_text())
-        if previous != json.loads(json.dumps(resolved)):
+        try:
+            previous = json.loads(saved_config.read_text())
+        except ValueError as error:
+            raise RunError(f"{saved_config}: unreadable ({error}); start over with --overwrite") from None
+        if not isinstance(previous, dict) or not _same_run(previous, resolved):
             raise RunError(f"{saved_config}: the saved config differs from this invocation's; resume with the "
                            f"same dataset, --frames, --config and --seed")
-    backend = select(config.backend)  # before writing anything: a missing GPU leaves no half run behind
-    if not resume:
-        _remove_previous_outputs(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            arrays, header = checkpoints.load(checkpoint_path)
+        except checkpoints.CheckpointError as error:
+            raise RunError(f"{error}; start over with --overwrite") from None
+    elif run_folder.is_run_folder(out_dir):
+        run_folder.remove_run_outputs(out_dir)
+    run_folder.write_marker(out_dir, run_folder.RUNNING, 0, total, method)
     write_json(out_dir / "config.json", resolved)
     try:
         mapper = info.create(config, sequence, backend.warp_device)
@@ -124,9 +154,12 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     per_frame: list[dict] = []
     loss_log: list[dict] = []
     if resume:
-        arrays, header = checkpoints.load(checkpoint_path)
-        mapper.load_state_dict(arrays, header["mapper"])
-        per_frame, loss_log = header["timings"], header["losses"]
+        try:
+            mapper.load_state_dict(arrays, header["mapper"])
+            per_frame, loss_log = header["timings"], header["losses"]
+        except (KeyError, TypeError, ValueError) as error:
+            raise RunError(f"{checkpoint_path}: does not hold this run's state ({type(error).__name__}: {error}); "
+                           f"start over with --overwrite") from None
         log(f"resuming {out_dir} at frame {len(per_frame)}")
     start_frame = len(per_frame)  # one row per frame taken, saved with the method's state
 
@@ -134,6 +167,7 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
         arrays, header = mapper.state_dict()
         checkpoints.save(checkpoint_path, arrays, {"mapper": header, "timings": per_frame, "losses": loss_log})
         write_losses()
+        run_folder.write_marker(out_dir, run_folder.RUNNING, len(per_frame), total, method)
 
     def write_losses():
         write_text(out_dir / "losses.jsonl", "".join(json.dumps(row) + "\n" for row in loss_log))
@@ -177,10 +211,13 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     mesh_start = time.perf_counter()
     meshes = _write_meshes(out_dir, mapper, backend.warp_device)
     final_meshing_ms = (time.perf_counter() - mesh_start) * 1e3
-    if capabilities.resume:
+    if capabilities.resume and config.checkpoint.every_n_frames > 0:  # 0 = never, not even at the end
         save_checkpoint()
     else:
         write_losses()
+    if not any(mesh is not None for mesh in meshes.values()):
+        log(f"warning: no object meshes: no object was reconstructed from {total} frames of {sequence.path} "
+            f"(check the depth scale, intrinsics and instance masks)")
     for name, content in mapper.report().items():
         write_json(out_dir / name, content)
     timings = {"per_frame": per_frame, "mean": _summary(per_frame), "final_meshing_ms": final_meshing_ms,
@@ -191,6 +228,7 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     plot_run(out_dir)
     if recorder is not None:
         recorder.finish(out_dir)
+    run_folder.write_marker(out_dir, run_folder.FINISHED, total, total, method)  # last: the run is complete
     return RunResult(out_dir, total, meshes, timings)
 
 
@@ -198,18 +236,6 @@ def _due(every: int, index: int, total: int) -> bool:
     """Whether a periodic output (every `every` frames, 0 = never) is due after frame `index`; the
     last frame's is the run's final output."""
     return bool(every) and (index + 1) % every == 0 and index + 1 < total
-
-
-def _remove_previous_outputs(out_dir: Path) -> None:
-    """A fresh run into an old run folder must not leave the old run's meshes to be evaluated."""
-    if not out_dir.is_dir():
-        return
-    for name in ("checkpoint.npz", "scene.ply", "background.ply", "timings.json", "losses.jsonl", "config.json",
-                 "priors.json", "scene.glb"):
-        (out_dir / name).unlink(missing_ok=True)
-    for folder in [out_dir / "meshes", out_dir / "eval", out_dir / "plots", *out_dir.glob("meshes_frame_*")]:
-        if folder.is_dir():
-            shutil.rmtree(folder)
 
 
 def _write_meshes(folder: Path, mapper, warp_device: str, write_scene: bool = True) -> dict:

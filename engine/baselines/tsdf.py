@@ -16,6 +16,7 @@ synthetic frame with 14 k valid points gave 0 triangles where `UniformTSDFVolume
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Iterable, Mapping
 
@@ -25,6 +26,8 @@ import trimesh
 from engine.config import MapperConfig, TSDFConfig
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.objects import ObjectRecord
+from engine.preprocess import background_by_class
+from kernels.common.errors import BackendUnavailable
 from kernels.common.camera import backproject
 
 Box = tuple[np.ndarray, np.ndarray]
@@ -109,15 +112,12 @@ class TSDFObjectMapper:
         depth = np.where(np.isfinite(frame.depth), frame.depth, 0.0).astype(np.float32)
 
         background = np.ones(depth.shape, dtype=bool)
-        semantic = getattr(frame, "semantic", None)
-        for instance_id in np.unique(frame.instance):
+        instances = background_by_class(frame.instance, getattr(frame, "semantic", None), self.background_classes)
+        for instance_id in np.unique(instances):
             instance_id = int(instance_id)
             if instance_id == 0:
                 continue
-            mask = frame.instance == instance_id
-            if semantic is not None and self.background_classes and \
-                    int(np.bincount(semantic[mask]).argmax()) in self.background_classes:
-                continue
+            mask = instances == instance_id
             background &= ~mask
             box = self.object_boxes.get(instance_id)
             if box is not None:
@@ -223,8 +223,20 @@ def create(config: MapperConfig, sequence, warp_device: str = "cpu") -> TSDFObje
     if not sequence.objects:
         raise MethodError(f"{sequence.path}: the TSDF baseline needs object extents known in advance "
                           f"(scene.json objects with GT meshes), as in the paper's baseline")
-    return TSDFObjectMapper(config.tsdf, gt_object_boxes(sequence.objects),
-                            background_classes=sequence.background_classes)
+    tsdf = config.tsdf
+    if config.backend == "gpu":  # never a silent CPU run: fuse on Open3D's CUDA device or refuse
+        tsdf = dataclasses.replace(tsdf, device=open3d_cuda_device())
+    return TSDFObjectMapper(tsdf, gt_object_boxes(sequence.objects), background_classes=sequence.background_classes)
+
+
+def open3d_cuda_device() -> str:
+    """'CUDA:0' when this Open3D build can use a CUDA device, else BackendUnavailable."""
+    import open3d.core as o3c
+
+    if not o3c.cuda.is_available():
+        raise BackendUnavailable("--backend gpu: this Open3D build has no usable CUDA device (the TSDF baseline "
+                                 "fuses with Open3D); install a CUDA build of open3d or use --backend cpu")
+    return "CUDA:0"
 
 
 register_method("tsdf", create, capabilities=TSDFObjectMapper.capabilities,

@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                 run_timings = json.loads((run_dir / "timings.json").read_text())
             else:
                 run_timings = reconstruct(sequence, run_dir, config=config, frames=args.frames, progress=False,
-                                          log=log).timings
+                                          log=log, overwrite=True).timings
             run_s = time.perf_counter() - started
             log(f"background {model}: evaluating")
             metrics = evaluate_run(run_dir, sequence, evaluation)

@@ -167,7 +167,7 @@ def run_pair(pair: Pair, scene_folder: str | None = None) -> dict:
                 resumed_at = None
         if run is None:
             run = reconstruct(sequence, pair.run_dir, config=pair.config, method=pair.kind, frames=pair.frames,
-                              progress=False, log=log)
+                              progress=False, log=log, overwrite=True)  # the batch owns its run folders
         run_s = time.perf_counter() - started
         log("evaluating")
         metrics = evaluate_run(pair.run_dir, sequence, pair.evaluation, progress=log)

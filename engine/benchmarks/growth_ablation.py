@@ -48,7 +48,7 @@ def run_growth_ablation(dataset: str | Path, out_dir: str | Path, base_config: M
             meshing=dataclasses.replace(base_config.meshing, every_n_frames=config.mesh_every))
         log(f"mapping with grids {'re-initialised' if reinitialise else 'interpolated'} at box growth")
         reconstruct(dataset, out_dir / name, config=variant_config, method="ours", frames=frames, progress=progress,
-                    log=log)
+                    log=log, overwrite=True)  # the benchmark owns its run folders
         runs[name] = out_dir / name
     result = evaluate_ablation(runs, open_sequence(dataset).path, config, progress=log)
     result["paths"] = {k: str(v) for k, v in write_outputs(result, out_dir).items()}

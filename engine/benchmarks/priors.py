@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         started = time.perf_counter()
         if "video" in needed and not libraries["video"].is_dir():
             source_run = args.out / scene / "seq0_from_scratch"
-            reconstruct(sequences["seq0"], source_run, config=base, progress=False, log=log)
+            reconstruct(sequences["seq0"], source_run, config=base, progress=False, log=log, overwrite=True)
             build_video_library(source_run, libraries["video"], args.backend, log)
         video_library_s = time.perf_counter() - started
         result["scenes"][scene], result["runs"][scene] = {}, {"mesh_library_s": mesh_library_s,

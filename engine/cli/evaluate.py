@@ -46,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="where the culling kernel runs (default %(default)s)")
     parser.add_argument("--error-scale", type=float, default=100 * DEFAULT_SCALE_M,
                         help="top of the error colour scale of eval/error_obj_<id>.ply, cm (default %(default)g)")
+    parser.add_argument("--force-gt", action="store_true",
+                        help="evaluate against --gt even if its scene.json is not the one the run was made from")
+    parser.add_argument("--allow-unfinished", action="store_true",
+                        help="evaluate a run that was killed or is still running (scores whatever meshes it holds)")
     parser.add_argument("--record", type=Path, default=None,
                         help="also write a rerun recording (.rrd) of GT and reconstruction side by side, coloured "
                              "by error; open it with `rerun FILE`")
@@ -59,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                                   scene_density_per_m2=args.scene_density * 1e4, tau_object_m=args.tau_object,
                                   tau_scene_m=args.tau_scene, frame_stride=args.frame_stride, seed=args.seed,
                                   backend=args.backend, evaluate_scene=not args.no_scene)
-        metrics = evaluate_run(args.run, args.gt, config, progress=lambda message: print(message, file=sys.stderr))
+        metrics = evaluate_run(args.run, args.gt, config, progress=lambda message: print(message, file=sys.stderr),
+                               force_gt=args.force_gt, allow_unfinished=args.allow_unfinished)
         out_dir = args.out or args.run / "eval"
         errors = object_errors(args.run, args.gt, scale_m=args.error_scale / 100)
         error_paths = write_error_meshes(errors, out_dir)

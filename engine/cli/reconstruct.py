@@ -11,6 +11,7 @@ from pathlib import Path
 
 from engine.config import ConfigError, MapperConfig, load_config
 from engine.datasets import LAYOUTS, DatasetError
+from engine.datasets.checks import CHECK_MODES
 from engine.methods.base import METHODS
 from engine.run import RunError, reconstruct
 from engine.viewer import ViewerError, open_run_recorder
@@ -39,6 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="intrinsics JSON (fx, fy, cx, cy in pixels; width, height) for Replica folders "
                              "without scene.json, or to override TUM's Freiburg defaults / a folder's intrinsics.json")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.npz")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the earlier run in RUN_DIR (without it, a run folder that holds a run is refused; "
+                             "a folder that is not a run folder is refused either way)")
+    parser.add_argument("--check-frames", choices=CHECK_MODES, default="headers",
+                        help="up-front check of every frame before the run: headers (size, pixel type, truncation; "
+                             "fast), full (decode every frame, instance/class consistency too), none")
     parser.add_argument("--checkpoint-every", type=int, default=None,
                         help="frames between checkpoints (count of frames; 0 = never)")
     parser.add_argument("--mesh-every", type=int, default=None,
@@ -62,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="write a rerun recording (.rrd file path) of the run, no display needed; open it with "
                              "`rerun FILE`")
     return parser
+
+
+def os_error_text(error: OSError) -> str:
+    """'<file>: <reason>' of an OSError (a disk-full error included)."""
+    where = error.filename if error.filename is not None else "output"
+    return f"{where}: {error.strerror or error}"
 
 
 def config_overrides(args: argparse.Namespace) -> dict:
@@ -97,10 +110,14 @@ def main(argv: list[str] | None = None) -> int:
         config = mapper_config(args)
         recorder = open_run_recorder(args.viewer, args.record, out_dir=args.out, viewer_url=args.viewer_url)
         result = reconstruct(args.dataset, args.out, config=config, method=args.method,
-                             frames=args.frames, resume=args.resume, layout=args.layout, intrinsics=args.intrinsics,
-                             progress=not args.no_progress, recorder=recorder)
+                             frames=args.frames, resume=args.resume, overwrite=args.overwrite, layout=args.layout,
+                             intrinsics=args.intrinsics, progress=not args.no_progress, recorder=recorder,
+                             check_frames=args.check_frames)
     except (BackendUnavailable, ConfigError, DatasetError, RunError, ViewerError) as error:
         print(f"error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a full disk, a folder that turned read-only: say which file
+        print(f"error: {os_error_text(error)}", file=sys.stderr)
         return 2
     finally:
         if recorder is not None:

@@ -20,6 +20,10 @@ class MaskFileSequence(Sequence):
         mask = self._files[frame_id]["mask"]
         return mask, self._instance_names.path if self._instance_names else mask
 
+    def image_files(self, position: int):
+        files, shape = self._files[self.frame_ids[position]], self.intrinsics.shape
+        return [("colour", files["rgb"], shape), ("depth", files["depth"], shape), ("instance", files["mask"], shape)]
+
     def _read_images(self, position: int, frame_id: int):
         files, shape = self._files[frame_id], self.intrinsics.shape
         rgb = read_rgb(files["rgb"], frame_id, shape)

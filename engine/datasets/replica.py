@@ -94,6 +94,11 @@ class ReplicaSequence(Sequence):
     def _label_files(self, frame_id: int) -> tuple[Path, Path]:
         return self._files["instance"][frame_id], self._files["semantic"][frame_id]
 
+    def image_files(self, position: int):
+        frame_id, shape = self.frame_ids[position], self.intrinsics.shape
+        kinds = (("rgb", "colour"), ("depth", "depth"), ("instance", "instance"), ("semantic", "class"))
+        return [(kind, self._files[key][frame_id], shape) for key, kind in kinds if key in self._files]
+
     def _read_images(self, position: int, frame_id: int):
         shape = self.intrinsics.shape
         rgb = read_rgb(self._files["rgb"][frame_id], frame_id, shape)

@@ -131,6 +131,13 @@ class ScanNetSequence(Sequence):
                                                f"size {self._color_intrinsics.width}x{self._color_intrinsics.height}")
         return resample_to_intrinsics(pixels, self._color_intrinsics, self.intrinsics, nearest=nearest)
 
+    def image_files(self, position: int):
+        frame_id = self.frame_ids[position]
+        files = [("colour", self._files["color"][frame_id], None),
+                 ("depth", self._files["depth"][frame_id], self.intrinsics.shape)]
+        return files + [(kind, self._files[key][frame_id], None) for key, kind in
+                        (("instance", "instance"), ("semantic", "class")) if key in self._files]
+
     def _read_images(self, position: int, frame_id: int):
         depth = read_depth(self._files["depth"][frame_id], frame_id, self.depth_scale, self.intrinsics.shape)
         color_file = self._files["color"][frame_id]

@@ -124,11 +124,11 @@ class Sequence(abc.ABC):
         return {instance: record.class_id for instance, record in self._classes.items()}
 
     def validate(self) -> None:
-        """Read every frame and run every check; raises DatasetError on the first problem."""
+        """Read every frame and run every check; raises DatasetError on the first problem. GT meshes
+        must exist; canonical meshes are optional (only library building from the scene needs them)."""
         for info in self.objects:
-            for what, mesh in (("mesh", info.mesh), ("canonical_mesh", info.canonical_mesh)):
-                if mesh is not None and not mesh.is_file():
-                    raise DatasetError(mesh, None, f"GT {what} of object {info.instance_id} ({info.name}) not found")
+            if not info.mesh.is_file():
+                raise DatasetError(info.mesh, None, f"GT mesh of object {info.instance_id} ({info.name}) not found")
         for position in range(len(self)):
             self[position]
 
@@ -136,6 +136,12 @@ class Sequence(abc.ABC):
         i = self.intrinsics
         return (f"{type(self).__name__}({str(self.path)!r}, {len(self)} frames, {i.width}x{i.height}, "
                 f"fx={i.fx:g} fy={i.fy:g} cx={i.cx:g} cy={i.cy:g})")
+
+    def image_files(self, position: int) -> list[tuple[str, Path, tuple[int, int] | None]]:
+        """(kind, file, expected (height, width) or None) of every image of a frame, for the
+        up-front header check (engine.datasets.checks); kind is 'colour', 'depth', 'instance' or
+        'class'. Layouts that do not say are checked only frame by frame as they are read."""
+        return []
 
     # --- for layouts ------------------------------------------------------------------------
     @abc.abstractmethod

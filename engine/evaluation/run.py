@@ -32,6 +32,7 @@ from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import (PROTOCOLS, EvaluationError, PreparedMesh, all_metrics, has_surface,
                                        mean_metrics)
 from engine.evaluation.visibility import SeenOracle
+from engine.run_folder import file_sha256, unfinished_reason
 
 OBJECT_MESH = re.compile(r"^obj_(\d+)\.ply$")
 
@@ -124,16 +125,46 @@ def _concatenate(meshes: list[trimesh.Trimesh | None]) -> trimesh.Trimesh | None
     return trimesh.util.concatenate(present) if len(present) > 1 else present[0]
 
 
+def check_run_finished(run_dir: Path) -> None:
+    """EvaluationError when the run was killed or is still running (its meshes are missing or stale)."""
+    reason = unfinished_reason(run_dir)
+    if reason is not None:
+        raise EvaluationError(f"{run_dir}: {reason}; resume it (reconstruct --resume) before evaluating, or pass "
+                              f"--allow-unfinished to score whatever meshes it holds")
+
+
+def check_own_ground_truth(run_config: dict, sequence_dir: Path) -> None:
+    """EvaluationError when `sequence_dir`'s scene.json is not the one the run was made from (its
+    checksum, recorded in config.json, differs). Runs recorded without a checksum are not checked."""
+    dataset = run_config.get("dataset", {})
+    recorded = dataset.get("scene_json_sha256")
+    scene_json = sequence_dir / "scene.json"
+    if not recorded or not scene_json.is_file():
+        return
+    found = file_sha256(scene_json)
+    if found != recorded:
+        seed = dataset.get("generator_seed")
+        raise EvaluationError(f"{scene_json}: not the ground truth of this run (the run was made from "
+                              f"{dataset.get('path')}, scene.json sha256 {recorded[:12]}..., generator seed {seed}; "
+                              f"this one's sha256 is {found[:12]}...). Pass --force-gt to evaluate against it anyway")
+
+
 def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConfig = EvaluationConfig(),
-                 *, progress=None) -> dict:
+                 *, progress=None, force_gt: bool = False, allow_unfinished: bool = False) -> dict:
     """Compute every metric of a run; returns the metrics.json dict (nothing is written here).
 
+    Refused (EvaluationError) for a run that did not finish unless `allow_unfinished`, and for
+    ground truth that is not the run's own (engine.run_folder.provenance) unless `force_gt`.
     `progress(message)`, if given, is called with a line before each stage.
     """
     say = progress or (lambda message: None)
     run_dir = Path(run_dir)
     run_config = read_run_config(run_dir)
+    if not allow_unfinished:
+        check_run_finished(run_dir)
     sequence_dir = resolve_sequence_dir(Path(gt_dir), run_config)
+    if not force_gt:
+        check_own_ground_truth(run_config, sequence_dir)
     sequence = open_sequence(sequence_dir)
     gt_objects = {info.instance_id: info for info in sequence.objects}
     if not gt_objects:

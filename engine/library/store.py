@@ -44,6 +44,7 @@ from typing import Iterable
 import numpy as np
 
 from engine import file_lock
+from kernels.common.atomic_io import check_free_space, folder_mode
 from kernels.common.camera import Intrinsics, check_rigid
 from kernels.spec import ModelSpec
 
@@ -491,7 +492,9 @@ class Library:
                 raise LibraryError(f"{target}: entry exists (pass overwrite=True to replace it)")
             staging = trash = None
             try:
+                check_free_space(target, len(array_bytes) + len(meta_bytes), f"library entry {entry.name!r}")
                 staging = Path(tempfile.mkdtemp(prefix=f".tmp-{entry.name}-", dir=self.root))
+                os.chmod(staging, folder_mode())  # mkdtemp's 0700 would hide the entry from the group
                 _write_file(staging / ARRAYS_FILE, array_bytes)
                 _write_file(staging / ENTRY_FILE, meta_bytes)
                 if target.exists():
