@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--preset", help="preset name from scenes/presets/ (smoke, tabletop, room)")
     source.add_argument("--spec", help="path to a scene spec JSON file (format: scenes/spec.py)")
-    parser.add_argument("--out", required=True, help="output folder (created; existing files are overwritten)")
+    parser.add_argument("--out", required=True, help="output folder (created; a scene generated there before is replaced whole)")
     parser.add_argument("--frames", type=int, default=300, help="frames per sequence, count (default 300)")
     parser.add_argument("--seed", type=int, default=0, help="random seed, integer; same seed -> same bytes (default 0)")
     parser.add_argument("--width", type=int, default=640, help="image width, pixels (default 640)")

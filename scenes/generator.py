@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +110,7 @@ def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, confi
     config.validate()
     spec = load_spec(preset)
     out = Path(out_dir)
+    remove_previous_scene(out)
     objects = build_objects(spec, config.seed)
     room_textures = assets.room_textures(np.random.default_rng([config.seed, 20]))
     if config.settle:
@@ -151,6 +154,36 @@ def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, confi
         if bar is not None:
             bar.close()
     return GeneratedScene(scene_dir=out, sequence_dirs=sequence_dirs, moved=moved)
+
+
+def generated_sequences(scene_dir: Path) -> list[Path]:
+    """The sequence folders of `scene_dir` that this generator wrote (scene.json with its format tag)."""
+    if not scene_dir.is_dir():
+        return []
+    found = []
+    for child in sorted(scene_dir.iterdir()):
+        try:
+            manifest = json.loads((child / "scene.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(manifest, dict) and manifest.get("format") == FORMAT:
+            found.append(child)
+    return found
+
+
+def remove_previous_scene(scene_dir: Path) -> None:
+    """Regenerating into a generated scene replaces it whole: an earlier generation's sequences and
+    GT meshes (seq1/, seq*_rearranged/, meshes_rearranged/ of other settings) would otherwise stay
+    beside the new ones, their scene.json pointing at the new meshes. Only what the generator wrote
+    is removed: sequence folders with its scene.json, and the meshes folders of a generated scene."""
+    sequences = generated_sequences(scene_dir)
+    if not sequences:
+        return
+    for folder in sequences:
+        shutil.rmtree(folder)
+    for folder in scene_dir.glob("meshes*"):
+        if folder.is_dir() and (folder.name == "meshes" or folder.name.startswith("meshes_")):
+            shutil.rmtree(folder)
 
 
 def _progress(total: int, description: str, enabled: bool):
