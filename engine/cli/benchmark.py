@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from kernels.common.errors import BackendUnavailable
+
 SUBCOMMANDS = ("kernels", "warp", "scenes", "mapper", "quality", "growth_ablation", "priors", "background")
 
 
@@ -16,4 +18,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     # imported by name: each benchmark pulls in what it measures (the generator, the mapper, ...)
     module = importlib.import_module(f"engine.benchmarks.{argv[0]}")
-    return int(module.main(argv[1:]) or 0)
+    try:
+        return int(module.main(argv[1:]) or 0)
+    except BackendUnavailable as error:  # --backend gpu without CUDA, from whichever benchmark
+        print(f"error: {error}", file=sys.stderr)
+        return 2

@@ -20,6 +20,7 @@ import argparse
 import functools
 import sys
 
+from engine.backend import select
 from engine.benchmarks.scene_data import mujoco_renderer_factory
 from engine.cluster import ClusterError, Resources, add_arguments, uses_ray
 from engine.config import ConfigError, load_config
@@ -30,6 +31,7 @@ from engine.library.from_run import RunEntryConfig, RunLibraryError
 from engine.library.parallel_build import build_mesh_entries
 from engine.library.populate import add_mesh_entries, add_run_entries
 from engine.library.store import Library, LibraryError
+from kernels.common.errors import BackendUnavailable
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -126,8 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = _mesh_fit_config(args) if args.command == "meshes" else _run_entry_config(args)
         descriptor = make_descriptor(args.descriptor, weights_path=args.clip_weights)
+        on_ray = args.command == "meshes" and uses_ray(args.workers, args.ray_address)
+        if not on_ray:  # here, before the library folder is made: no GPU leaves no empty library behind
+            select(args.backend, warp=False)
         library = Library(args.out)
-        if args.command == "meshes" and uses_ray(args.workers, args.ray_address):
+        if on_ray:
             return _build_meshes_on_ray(args, library, config)
         if args.command == "meshes":
             added = add_mesh_entries(library, args.sources, config, descriptor, mujoco_renderer_factory,
@@ -135,8 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             added = add_run_entries(library, args.run_dir, config, descriptor, prefix=args.prefix,
                                     overwrite=args.overwrite, progress=not args.no_progress)
-    except (ClusterError, ConfigError, DatasetError, DescriptorUnavailable, LibraryError, RunLibraryError,
-            ValueError) as error:
+    except (BackendUnavailable, ClusterError, ConfigError, DatasetError, DescriptorUnavailable, LibraryError,
+            RunLibraryError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"added {len(added)} entries to {library.root}")

@@ -112,11 +112,17 @@ def write_bytes(path: str | os.PathLike, data: bytes, what: str = "") -> None:
     """Write `data` atomically. Until the rename, the old file and the new one both exist, so the
     free space needed is the new file's size (checked first: InsufficientSpace names the file)."""
     check_free_space(path, len(data), what or Path(path).name)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
+    try:
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+    except OSError as error:
+        if error.filename is not None and Path(error.filename).name == Path(path).name:
+            raise
+        # name the target, not the hidden temporary (a full disk fails mid-write with no name at all)
+        raise OSError(error.errno, error.strerror or str(error), str(path)) from error
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:
