@@ -14,6 +14,8 @@ import math
 import numpy as np
 
 from scenes import assets
+from scenes.assets.asset import make_trimesh
+from scenes.assets.geometry import place_on_ground
 from scenes.spec import ObjectSpec, SceneSpec
 
 PLACEMENT_TRIES = 400
@@ -129,8 +131,9 @@ class Support:
 
 
 def surface_heights(mesh, points_xy: np.ndarray) -> np.ndarray:
-    """Per point of `points_xy` [N, 2], the max z of the triangles of `mesh` vertically above/below it
-    (the bounding-box top where none is)."""
+    """Per point of `points_xy` [N, 2], the height of the top surface of `mesh` there: a vertical ray
+    cast down onto its triangles (the max z of those vertically above/below the point); -inf where
+    the ray misses the mesh (off the edge of a round table top), which no object may stand on."""
     triangles = np.asarray(mesh.triangles)  # [F, 3, 3]
     a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
     v0, v1 = (b - a)[:, :2], (c - a)[:, :2]
@@ -143,8 +146,7 @@ def surface_heights(mesh, points_xy: np.ndarray) -> np.ndarray:
     gamma = (v0[:, 0] * p[..., 1] - v0[:, 1] * p[..., 0]) / det
     inside = (beta >= -1e-9) & (gamma >= -1e-9) & (beta + gamma <= 1 + 1e-9)
     z = a[None, :, 2] + beta * dz1 + gamma * dz2
-    heights = np.max(np.where(inside, z, -np.inf), axis=1)
-    return np.where(np.isfinite(heights), heights, float(mesh.bounds[1, 2]))
+    return np.max(np.where(inside, z, -np.inf), axis=1)
 
 
 def floor_support(spec: SceneSpec) -> Support:
@@ -174,6 +176,8 @@ def build_objects(spec: SceneSpec, seed: int) -> list[SceneObject]:
                                           category=obj_spec.category)
         else:
             asset = assets.make_asset(obj_spec.category, rng)
+        if obj_spec.tilt is not None:
+            asset = tilted(asset, np.array(obj_spec.tilt))
         objects.append(SceneObject(index + 1, obj_spec, asset, np.eye(4)))
     rng = np.random.default_rng([seed, 11])
     placed: list[SceneObject] = []
@@ -181,6 +185,13 @@ def build_objects(spec: SceneSpec, seed: int) -> list[SceneObject]:
         obj.T_world_object = place(obj, spec, placed, rng)
         placed.append(obj)
     return objects
+
+
+def tilted(asset, rotation: np.ndarray):
+    """`asset` with its mesh rotated by `rotation` (roll/pitch of a spec's full rotation) and resting on
+    its lowest point again; vertex order, UVs and texture are kept."""
+    vertices = place_on_ground(np.asarray(asset.mesh.vertices) @ np.asarray(rotation).T)
+    return dataclasses.replace(asset, mesh=make_trimesh(vertices, asset.mesh.faces))
 
 
 def _support_of(obj: SceneObject, spec: SceneSpec, placed: list[SceneObject]) -> Support:
@@ -242,6 +253,9 @@ def place(obj: SceneObject, spec: SceneSpec, others: list[SceneObject], rng: np.
         samples = np.stack(np.meshgrid(np.linspace(0, 1, 7), np.linspace(0, 1, 7)), -1).reshape(-1, 2)
         local_points = (bounds[0, :2] + samples * (bounds[1, :2] - bounds[0, :2])) @ rotation_z(yaw)[:2, :2].T + xy
         heights = support.heights_under(np.concatenate([local_points, corners]))
+        if not np.all(np.isfinite(heights)):
+            last_problem = f"part of its footprint overhangs the edge of {obj.spec.on!r} (no surface under it)"
+            continue
         if np.ptp(heights) > UNEVEN_SUPPORT:
             last_problem = f"the surface of {obj.spec.on!r} under it is not flat (a backrest, an armrest?)"
             continue

@@ -25,6 +25,10 @@ Fields of an object (metres, degrees):
   coordinates for a fully explicit pose (then `on` is not allowed); default random.
 - `region`: `[[xmin, ymin], [xmax, ymax]]` in the support's frame limiting random positions.
 - `yaw_deg`: number or `"random"` (default).
+- `rpy_deg`: `[roll, pitch, yaw]` (degrees; R = Rz(yaw) Ry(pitch) Rx(roll), world axes) or
+  `quaternion`: `[w, x, y, z]`: a full rotation, for lying or flipped objects (instead of
+  `yaw_deg`). Roll and pitch tilt the mesh before placement (it then rests on its lowest point;
+  the object frame of the GT is the tilted mesh's), the yaw turns it about z as `yaw_deg` does.
 `rearrange` (optional, used by the rearranged variant): `move` names objects to move, `count` the
 total number of objects moved (default max(1, len(move)), random extra ones are tabletop objects).
 The room is centred at the origin, floor at z = 0, walls at x = ±size[0]/2, y = ±size[1]/2.
@@ -42,7 +46,8 @@ from scenes import assets
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
-_OBJECT_KEYS = {"name", "category", "mesh", "texture", "scale", "count", "on", "position", "region", "yaw_deg"}
+_OBJECT_KEYS = {"name", "category", "mesh", "texture", "scale", "count", "on", "position", "region", "yaw_deg",
+                "rpy_deg", "quaternion"}
 _TOP_KEYS = {"name", "room", "objects", "rearrange", "description"}
 
 
@@ -78,6 +83,9 @@ class ObjectSpec:
     """[[xmin, ymin], [xmax, ymax]] in the support frame bounding random positions, or None."""
     yaw_deg: float | None = None
     """Rotation about world z in degrees, or None for random."""
+    tilt: tuple[tuple[float, float, float], ...] | None = None
+    """3x3 rotation applied to the mesh before placement (the roll/pitch part of `rpy_deg` or
+    `quaternion`; its yaw is `yaw_deg`), or None for upright."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,6 +223,18 @@ def parse_spec(data: Any, *, origin: str, base_dir: Path, default_name: str) -> 
             yaw = None
         else:
             yaw = _number(yaw, fail, f"{field}.yaw_deg")
+        tilt = None
+        rotations = [key for key in ("yaw_deg", "rpy_deg", "quaternion") if key in entry]
+        if len(rotations) > 1:
+            raise fail(f"{field}.{rotations[1]}", f"give one of yaw_deg, rpy_deg, quaternion (got {rotations})")
+        if "rpy_deg" in entry:
+            roll, pitch, yaw_rpy = _number_list(entry["rpy_deg"], 3, fail, f"{field}.rpy_deg")
+            yaw, tilt = split_yaw(rotation_from_rpy(roll, pitch, yaw_rpy))
+        elif "quaternion" in entry:
+            quaternion = _number_list(entry["quaternion"], 4, fail, f"{field}.quaternion")
+            if not math.isclose(math.sqrt(sum(q * q for q in quaternion)), 1.0, abs_tol=1e-6):
+                raise fail(f"{field}.quaternion", f"must be a unit quaternion [w, x, y, z], got {quaternion}")
+            yaw, tilt = split_yaw(rotation_from_quaternion(*quaternion))
         base_name = entry.get("name")
         if base_name is not None and (not isinstance(base_name, str) or not base_name or base_name == "floor"):
             raise fail(f"{field}.name", "must be a non-empty string other than 'floor'")
@@ -232,7 +252,7 @@ def parse_spec(data: Any, *, origin: str, base_dir: Path, default_name: str) -> 
                 raise fail(f"{field}.name", f"duplicate object name {object_name!r}")
             names.add(object_name)
             objects.append(ObjectSpec(name=object_name, category=category, mesh=mesh, texture=texture, scale=scale,
-                                      on=on, position=position, region=region, yaw_deg=yaw))
+                                      on=on, position=position, region=region, yaw_deg=yaw, tilt=tilt))
 
     rearrange_data = data.get("rearrange", {})
     if not isinstance(rearrange_data, dict):
@@ -257,6 +277,32 @@ def parse_spec(data: Any, *, origin: str, base_dir: Path, default_name: str) -> 
         raise fail("rearrange.count", f"{move_count} is fewer than the {len(move)} objects named in rearrange.move")
     return SceneSpec(name=name, source=origin, room=room, objects=tuple(objects),
                      rearrange=RearrangeSpec(move=tuple(move), count=move_count))
+
+
+def rotation_from_rpy(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[list[float]]:
+    """R = Rz(yaw) Ry(pitch) Rx(roll), degrees, as nested lists."""
+    r, p, y = (math.radians(a) for a in (roll_deg, pitch_deg, yaw_deg))
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr]]
+
+
+def rotation_from_quaternion(w: float, x: float, y: float, z: float) -> list[list[float]]:
+    """The rotation of the unit quaternion w + xi + yj + zk."""
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+
+
+def split_yaw(rotation: list[list[float]]) -> tuple[float, tuple[tuple[float, float, float], ...]]:
+    """(yaw degrees, tilt) with rotation = Rz(yaw) tilt: the layout turns objects about z, the tilt is
+    applied to the mesh. tilt is Ry(pitch) Rx(roll) of the rotation's ZYX angles."""
+    yaw = math.atan2(rotation[1][0], rotation[0][0])
+    c, s = math.cos(-yaw), math.sin(-yaw)
+    undo = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    tilt = tuple(tuple(sum(undo[i][k] * rotation[k][j] for k in range(3)) for j in range(3)) for i in range(3))
+    return math.degrees(yaw), tilt
 
 
 def _number(value: Any, fail, field: str, positive: bool = False) -> float:

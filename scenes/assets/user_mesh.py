@@ -106,6 +106,10 @@ def load_user_mesh(path, texture_path=None, scale: float = 1.0, category: str = 
         raise ValueError(f"user mesh {path!r}: cannot read it as a mesh ({type(error).__name__}: {error})") from error
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
         raise ValueError(f"user mesh {path!r}: contains no triangles")
+    if mesh.visual.kind is None:
+        # STL (and any mesh without UVs or colours) stores three vertices per face: merge them by
+        # position, or the object carries 3x the vertices and a 3x larger canonical OBJ
+        mesh.merge_vertices(merge_tex=True, merge_norm=True)
     vertices = np.asarray(mesh.vertices, np.float64) * float(scale)
     faces = np.asarray(mesh.faces, np.int64)
     if not np.isfinite(vertices).all():
