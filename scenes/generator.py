@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from kernels.common.atomic_io import write_json, write_text
 from kernels.common.camera import DEPTH_PNG_SCALE, mujoco_intrinsics
+from kernels.common.progress_log import PeriodicLog, on_terminal
 from scenes import assets, files
 from scenes.layout import SceneObject, build_objects, choose_moved, object_box, rearrange
 from scenes.model import (ModelConfig, background_geom_classes, build_model, gt_object_meshes, gt_room_meshes,
@@ -187,6 +188,9 @@ def remove_previous_scene(scene_dir: Path) -> None:
 
 
 def _progress(total: int, description: str, enabled: bool):
+    """A bar on a terminal (unless disabled); elsewhere (a log file) a line every 30 s, whatever `enabled`."""
+    if not on_terminal():
+        return PeriodicLog(description, total)
     if not enabled:
         return None
     return tqdm(total=total, desc=description, unit="frame")

@@ -17,6 +17,7 @@ from engine.library.fit import MeshFitConfig, fit_mesh_entry, mesh_sources
 from engine.library.from_run import RunEntryConfig, entries_from_run
 from engine.library.store import Library, LibraryEntry
 from engine.library.views import MeshRendererFactory
+from kernels.common.progress_log import PeriodicLog, on_terminal
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +61,9 @@ def add_mesh_entries(library: Library, paths: Sequence[str | os.PathLike], confi
     _refuse_existing(library, [source.name for source in sources], overwrite)
     added = []
     steps_total = config.fit.steps
-    with _progress(progress) as bar:
+    # to a log file (no terminal) the bar shows nothing for minutes: a line every 30 s instead
+    log = None if on_terminal() else PeriodicLog("fit meshes", total=len(sources))
+    with _progress(progress and log is None) as bar:
         objects = bar.add_task("objects", total=len(sources), status="")
         steps = bar.add_task("fit", total=steps_total, status="")
         for source in sources:
@@ -68,11 +71,17 @@ def add_mesh_entries(library: Library, paths: Sequence[str | os.PathLike], confi
 
             def on_step(step, loss, name=source.name):
                 bar.update(steps, completed=step + 1, status=f"{name} loss {loss:.3f}")
+                if log is not None:
+                    log.set(len(added), f"{name} step {step + 1}/{steps_total} loss {loss:.3f}")
 
             entry, fitted = fit_mesh_entry(source, config, descriptor, on_step=on_step,
                                            renderer_factory=renderer_factory)
             added.append(_add(library, entry, overwrite, fitted["loss"]))
             bar.update(objects, advance=1)
+            if log is not None:
+                log.set(len(added), f"added {entry.name}")
+    if log is not None:
+        log.close()
     return added
 
 
