@@ -31,13 +31,13 @@ from engine import checkpoint as checkpoints
 from kernels.common.atomic_io import write_json, write_text, write_with
 from engine.backend import select
 from engine.config import MapperConfig, to_dict
-from engine import run_folder
+from engine import output_folder
 from engine.datasets import open_sequence
 from engine.datasets.checks import check_inputs
 from engine.datasets.instance_names import instance_class_names
 from engine.meshing import scene_mesh
 from engine.methods.base import MethodError, method_info
-from engine.run_folder import RunError
+from engine.output_folder import RunError
 from engine.run_plots import plot_run
 from engine.scene_export import write_scene_glb
 from engine.viewer import object_boxes
@@ -57,7 +57,7 @@ def _write_mesh(path: Path, mesh: trimesh.Trimesh) -> None:
 
 
 def _resolved(config: MapperConfig, sequence, method: str, frames: int, layout: str) -> dict:
-    dataset = {"path": str(sequence.path), "layout": layout, "frames": frames, **run_folder.provenance(sequence.path)}
+    dataset = {"path": str(sequence.path), "layout": layout, "frames": frames, **output_folder.provenance(sequence.path)}
     return {"method": method, "seed": config.seed, "backend": config.backend, "dataset": dataset,
             "mapper": to_dict(config)}
 
@@ -67,7 +67,7 @@ def _same_run(previous: dict, resolved: dict) -> bool:
     is compared without it)."""
     current = json.loads(json.dumps(resolved))
     if isinstance(previous.get("dataset"), dict):
-        for key in run_folder.provenance(Path(".")):
+        for key in output_folder.provenance(Path(".")):
             if key not in previous["dataset"]:
                 current["dataset"].pop(key, None)
     return previous == current
@@ -95,7 +95,7 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     """Run `method` (a registered name, engine.methods.base) over the first `frames` frames of
     `dataset` into the run folder `out_dir` (module docstring); `resume` continues an interrupted
     run of a method that checkpoints, `overwrite` replaces an earlier run in `out_dir` (a folder
-    that is not a run folder is never written into: engine.run_folder). RunError when the run cannot
+    that is not a run folder is never written into: engine.output_folder). RunError when the run cannot
     start or resume as asked. `check_frames`: how every frame's files are checked before the run
     starts ('headers': sizes, dtypes and PNG headers; 'full': every image decoded; 'none').
 
@@ -109,7 +109,7 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     out_dir = Path(out_dir)
     if resume and not capabilities.resume:
         raise RunError(f"--resume is not supported by --method {method} ({capabilities.no_resume_reason})")
-    run_folder.check_target(out_dir, resume=resume, overwrite=overwrite)  # before reading any input
+    output_folder.check_target(out_dir, resume=resume, overwrite=overwrite)  # before reading any input
     sequence = open_sequence(dataset, layout=layout, intrinsics=intrinsics)
     total = len(sequence) if frames is None else min(int(frames), len(sequence))
     if total <= 0:
@@ -117,8 +117,8 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     check_inputs(sequence, total, mode=check_frames)
     resolved = _resolved(config, sequence, method, total, sequence.layout)
     backend = select(config.backend)  # before writing anything: a missing GPU leaves no half run behind
-    with run_folder.locked(out_dir):
-        run_folder.check_target(out_dir, resume=resume, overwrite=overwrite)  # again, now that no one else writes
+    with output_folder.locked(out_dir):
+        output_folder.check_target(out_dir, resume=resume, overwrite=overwrite)  # again, now that no one else writes
         return _run(info, sequence, out_dir, config, resolved, backend, method=method, total=total, resume=resume,
                     progress=progress, log=log, recorder=recorder)
 
@@ -142,9 +142,9 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
             arrays, header = checkpoints.load(checkpoint_path)
         except checkpoints.CheckpointError as error:
             raise RunError(f"{error}; start over with --overwrite") from None
-    elif run_folder.is_run_folder(out_dir):
-        run_folder.remove_run_outputs(out_dir)
-    run_folder.write_marker(out_dir, run_folder.RUNNING, 0, total, method)
+    elif output_folder.is_run_folder(out_dir):
+        output_folder.remove_run_outputs(out_dir)
+    output_folder.write_marker(out_dir, output_folder.RUNNING, 0, total, method)
     write_json(out_dir / "config.json", resolved)
     try:
         mapper = info.create(config, sequence, backend.warp_device)
@@ -167,7 +167,7 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
         arrays, header = mapper.state_dict()
         checkpoints.save(checkpoint_path, arrays, {"mapper": header, "timings": per_frame, "losses": loss_log})
         write_losses()
-        run_folder.write_marker(out_dir, run_folder.RUNNING, len(per_frame), total, method)
+        output_folder.write_marker(out_dir, output_folder.RUNNING, len(per_frame), total, method)
 
     def write_losses():
         write_text(out_dir / "losses.jsonl", "".join(json.dumps(row) + "\n" for row in loss_log))
@@ -228,7 +228,7 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
     plot_run(out_dir)
     if recorder is not None:
         recorder.finish(out_dir)
-    run_folder.write_marker(out_dir, run_folder.FINISHED, total, total, method)  # last: the run is complete
+    output_folder.write_marker(out_dir, output_folder.FINISHED, total, total, method)  # last: the run is complete
     return RunResult(out_dir, total, meshes, timings)
 
 

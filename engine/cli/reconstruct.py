@@ -14,6 +14,7 @@ from engine.datasets import LAYOUTS, DatasetError
 from engine.datasets.checks import CHECK_MODES
 from engine.methods.base import METHODS
 from engine.run import RunError, reconstruct
+from engine.output_folder import check_target
 from engine.viewer import ViewerError, open_run_recorder
 from kernels.common.errors import BackendUnavailable
 
@@ -108,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     recorder = None
     try:
         config = mapper_config(args)
+        check_target(args.out, resume=args.resume, overwrite=args.overwrite)  # before the viewer writes there
         recorder = open_run_recorder(args.viewer, args.record, out_dir=args.out, viewer_url=args.viewer_url)
         result = reconstruct(args.dataset, args.out, config=config, method=args.method,
                              frames=args.frames, resume=args.resume, overwrite=args.overwrite, layout=args.layout,

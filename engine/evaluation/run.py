@@ -32,7 +32,7 @@ from engine.evaluation.config import EvaluationConfig
 from engine.evaluation.metrics import (PROTOCOLS, EvaluationError, PreparedMesh, all_metrics, has_surface,
                                        mean_metrics)
 from engine.evaluation.visibility import SeenOracle
-from engine.run_folder import file_sha256, unfinished_reason
+from engine.output_folder import file_sha256, unfinished_reason
 
 OBJECT_MESH = re.compile(r"^obj_(\d+)\.ply$")
 
@@ -154,7 +154,7 @@ def evaluate_run(run_dir: str | Path, gt_dir: str | Path, config: EvaluationConf
     """Compute every metric of a run; returns the metrics.json dict (nothing is written here).
 
     Refused (EvaluationError) for a run that did not finish unless `allow_unfinished`, and for
-    ground truth that is not the run's own (engine.run_folder.provenance) unless `force_gt`.
+    ground truth that is not the run's own (engine.output_folder.provenance) unless `force_gt`.
     `progress(message)`, if given, is called with a line before each stage.
     """
     say = progress or (lambda message: None)

@@ -14,7 +14,7 @@ import pytest
 
 from engine.config import load_config
 from engine.run import RunError, reconstruct
-from engine.run_folder import read_marker
+from engine.output_folder import read_marker
 from tests.reliability.helpers import TOY, copy_scene, reconstruct_cli, tsdf_run
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -7,7 +7,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from engine.run_folder import read_marker, write_marker
+from engine.output_folder import read_marker, write_marker
 from tests.reliability.helpers import cli, copy_scene, edit_scene_json, reconstruct_cli, tsdf_run
 
 

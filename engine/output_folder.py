@@ -31,7 +31,9 @@ RUN_OUTPUTS = ("checkpoint.npz", "scene.ply", "background.ply", "timings.json", 
                "priors.json", "scene.glb", "recording.rrd", MARKER)
 """Files of a run (what a fresh run into an old run folder removes, besides the folders below)."""
 RUN_OUTPUT_FOLDERS = ("meshes", "eval", "plots")
-_IGNORED = (LOCK_FILE,)
+_IGNORED = (LOCK_FILE, "recording.partial.rrd")
+"""What a folder may hold and still count as empty: the lock, and the recording the run's own viewer
+(engine.viewer, opened before the run) has just started."""
 
 
 class RunError(RuntimeError):
