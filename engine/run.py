@@ -4,15 +4,19 @@ Any registered method (engine.methods.base: 'ours', 'tsdf', ...) runs through th
 what a method can do beyond stepping and meshing (resume, mesh snapshots) is read from its
 capabilities, never from its name.
 
-Run folder:
-  config.json            resolved config (mapper settings, dataset, method, seed) — the only input
-                         later tools need
+Run folder (engine/output_folder.py: what may be written into, the lock, provenance):
+  run.json               marker: format tag, status 'running' until the last output is written,
+                         then 'finished', frames done (only a folder holding it is ever cleaned)
+  .lock                  held by the writing process (names its PID); gone when it ends
+  config.json            resolved config (mapper settings, method, seed, dataset path, scene.json
+                         sha256, generator seed) — the only input later tools need
   meshes/obj_<id>.ply    per-object coloured meshes, world frame
   scene.ply              all objects + background
   background.ply         the background model's mesh alone (instance 0; ours, when it holds a surface)
   timings.json           per-frame milliseconds by phase (data, warp, optimisation, meshing) and means
   losses.jsonl           per frame: loss terms (depth, colour, mask, total) of every object
-  checkpoint.npz         latest method state (methods that resume: ours), for --resume
+  checkpoint.npz         latest method state (methods that resume: ours), for --resume; every
+                         checkpoint.every_n_frames frames and at the end (0: never)
   priors.json            with a library (priors.library): per object, retrieval/registration
                          attempts and the entry it was initialised from (method report)
   meshes_frame_<i>/      intermediate meshes when meshing.every_n_frames > 0 (methods with snapshots)
