@@ -148,7 +148,8 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
             raise RunError(f"{error}; start over with --overwrite") from None
     elif output_folder.is_run_folder(out_dir):
         output_folder.remove_run_outputs(out_dir)
-    output_folder.write_marker(out_dir, output_folder.RUNNING, 0, total, method)
+    frames_done = len(header.get("timings") or []) if resume else 0
+    output_folder.write_marker(out_dir, output_folder.RUNNING, frames_done, total, method)
     write_json(out_dir / "config.json", resolved)
     try:
         mapper = info.create(config, sequence, backend.warp_device)

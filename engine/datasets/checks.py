@@ -6,8 +6,8 @@
   the image;
 - mode 'headers' (default): every frame's image files opened without decoding the pixels (PIL
   reads only the header): present, the expected size, the expected pixel type (8-bit colour,
-  16-bit depth, single-channel labels), and a PNG ends with its IEND chunk / a JPEG with its end
-  marker (a truncated file does not); cheap (milliseconds per frame);
+  16-bit depth, single-channel labels), and a PNG's IEND chunk / a JPEG's end marker is among its
+  last bytes (a truncated file has none); cheap (milliseconds per frame);
 - mode 'full': every frame decoded and run through every check of the reader (instance/class
   consistency included): `Sequence.validate()` for the frames used;
 - every mode but 'none': a few frames' depth decoded: all-zero depth or a median depth outside
@@ -33,7 +33,10 @@ DEPTH_SAMPLES = 3
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _JPEG_END = b"\xff\xd9"
 _SINGLE_CHANNEL = {"1", "L", "P", "I", "I;16", "I;16B", "I;16L", "I;16N", "F"}
-_SIXTEEN_BIT = {"I;16", "I;16B", "I;16L", "I;16N"}
+_DEPTH_MODES = {"I;16", "I;16B", "I;16L", "I;16N", "I"}
+"""Pillow's modes of a 16-bit grayscale PNG (older Pillow opens it as 'I'; the reader checks the rest)."""
+_END_WINDOW = 1024
+"""The end marker must lie in a file's last bytes (some writers append a little after it)."""
 
 
 def check_intrinsics(sequence) -> None:
@@ -63,9 +66,9 @@ def _check_header(kind: str, path: Path, frame: int, shape: tuple[int, int] | No
                                         f"{error})") from None
     if shape is not None and (height, width) != tuple(shape):
         raise DatasetError(path, frame, f"{kind} image is {width}x{height} (WxH), expected {shape[1]}x{shape[0]}")
-    if kind == "colour" and mode in _SINGLE_CHANNEL:
+    if kind == "colour" and mode in _SINGLE_CHANNEL - {"P"}:  # a palette image decodes to RGB
         raise DatasetError(path, frame, f"colour image is single-channel (mode {mode}); expected 8-bit RGB")
-    if kind == "depth" and mode not in _SIXTEEN_BIT:
+    if kind == "depth" and mode not in _DEPTH_MODES:
         pixel = "8-bit" if mode in ("L", "P", "1") else f"mode {mode}"
         raise DatasetError(path, frame, f"depth image is {pixel}; expected a 16-bit unsigned PNG")
     if kind in ("instance", "class") and mode not in _SINGLE_CHANNEL - {"F"}:
@@ -73,8 +76,8 @@ def _check_header(kind: str, path: Path, frame: int, shape: tuple[int, int] | No
     end = _PNG_END if image_format == "PNG" else _JPEG_END if image_format == "JPEG" else None
     if end is not None:
         with open(path, "rb") as handle:
-            handle.seek(max(0, path.stat().st_size - len(end)))
-            if handle.read() != end:
+            handle.seek(max(0, path.stat().st_size - _END_WINDOW))
+            if end not in handle.read():
                 raise DatasetError(path, frame, f"{kind} image is truncated (no {image_format} end marker)")
 
 

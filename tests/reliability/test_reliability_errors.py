@@ -201,3 +201,25 @@ def test_case11_tsdf_with_backend_gpu_fuses_on_cuda_or_refuses(smoke_scene, monk
     with pytest.raises(BackendUnavailable, match="--backend gpu"):
         create(config, sequence)
     assert create(load_config(preset="fast"), sequence).config.device == "CPU:0"
+
+
+def test_case09_the_header_check_refuses_only_what_the_reader_would(tmp_path):
+    from PIL import Image
+
+    from engine.datasets import DatasetError
+    from engine.datasets.checks import _check_header
+
+    palette = tmp_path / "palette.png"
+    Image.fromarray(np.arange(48, dtype=np.uint8).reshape(6, 8)).convert("P").save(palette)
+    _check_header("colour", palette, 0, (6, 8))  # a palette image decodes to RGB: fine
+    photo = tmp_path / "photo.jpg"
+    iio.imwrite(photo, np.full((6, 8, 3), 128, np.uint8))
+    photo.write_bytes(photo.read_bytes() + b"\0" * 16)  # some cameras pad after the end marker
+    _check_header("colour", photo, 0, (6, 8))
+    photo.write_bytes(photo.read_bytes()[:-40])
+    with pytest.raises(DatasetError, match="(?i)truncated"):
+        _check_header("colour", photo, 0, (6, 8))
+    gray = tmp_path / "gray.png"
+    Image.fromarray(np.zeros((6, 8), np.uint8)).save(gray)
+    with pytest.raises(DatasetError, match="colour image is single-channel"):
+        _check_header("colour", gray, 0, None)
