@@ -33,7 +33,7 @@ $(VENV)/.installed: setup.py
 
 demo: setup
 	$(PY) tools/generate_scene.py --preset $(DEMO_PRESET) --frames $(DEMO_FRAMES) --out $(DEMO_DATA) --seed 0
-	$(PY) tools/reconstruct.py $(DEMO_DATA)/seq0 --out $(DEMO_RUN) --backend cpu --preset fast --seed 0
+	$(PY) tools/reconstruct.py $(DEMO_DATA)/seq0 --out $(DEMO_RUN) --backend cpu --preset fast --seed 0 --overwrite
 	$(PY) tools/evaluate.py $(DEMO_RUN) --gt $(DEMO_DATA)
 	@echo "scene: $(DEMO_DATA)   reconstruction and evaluation: $(DEMO_RUN)"
 

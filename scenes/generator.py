@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +30,7 @@ from tqdm import tqdm
 
 from kernels.common.atomic_io import write_json, write_text
 from kernels.common.camera import DEPTH_PNG_SCALE, mujoco_intrinsics
+from kernels.common.progress_log import PeriodicLog, on_terminal
 from scenes import assets, files
 from scenes.layout import SceneObject, build_objects, choose_moved, object_box, rearrange
 from scenes.model import (ModelConfig, background_geom_classes, build_model, gt_object_meshes, gt_room_meshes,
@@ -108,6 +111,7 @@ def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, confi
     config.validate()
     spec = load_spec(preset)
     out = Path(out_dir)
+    remove_previous_scene(out)
     objects = build_objects(spec, config.seed)
     room_textures = assets.room_textures(np.random.default_rng([config.seed, 20]))
     if config.settle:
@@ -153,7 +157,40 @@ def generate(preset: str | os.PathLike | dict, out_dir: str | os.PathLike, confi
     return GeneratedScene(scene_dir=out, sequence_dirs=sequence_dirs, moved=moved)
 
 
+def generated_sequences(scene_dir: Path) -> list[Path]:
+    """The sequence folders of `scene_dir` that this generator wrote (scene.json with its format tag)."""
+    if not scene_dir.is_dir():
+        return []
+    found = []
+    for child in sorted(scene_dir.iterdir()):
+        try:
+            manifest = json.loads((child / "scene.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(manifest, dict) and manifest.get("format") == FORMAT:
+            found.append(child)
+    return found
+
+
+def remove_previous_scene(scene_dir: Path) -> None:
+    """Regenerating into a generated scene replaces it whole: an earlier generation's sequences and
+    GT meshes (seq1/, seq*_rearranged/, meshes_rearranged/ of other settings) would otherwise stay
+    beside the new ones, their scene.json pointing at the new meshes. Only what the generator wrote
+    is removed: sequence folders with its scene.json, and the meshes folders of a generated scene."""
+    sequences = generated_sequences(scene_dir)
+    if not sequences:
+        return
+    for folder in sequences:
+        shutil.rmtree(folder)
+    for folder in scene_dir.glob("meshes*"):
+        if folder.is_dir() and (folder.name == "meshes" or folder.name.startswith("meshes_")):
+            shutil.rmtree(folder)
+
+
 def _progress(total: int, description: str, enabled: bool):
+    """A bar on a terminal (unless disabled); elsewhere (a log file) a line every 30 s, whatever `enabled`."""
+    if not on_terminal():
+        return PeriodicLog(description, total)
     if not enabled:
         return None
     return tqdm(total=total, desc=description, unit="frame")
