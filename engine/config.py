@@ -1,4 +1,6 @@
-"""Config dataclasses of a run, one per component; defaults are the paper's settings.
+"""Config dataclasses of a run, one per component; defaults are the paper's settings, except
+where this project goes beyond the paper (each such field says so): the preset `paper-faithful`
+restores the paper's behaviour there.
 
 `MapperConfig` is the resolved config written next to every run as `config.json` and the only
 input later tools need. `load_config(path_or_dict)` merges a partial JSON over the defaults and
@@ -242,6 +244,26 @@ class MeshingConfig:
     """Lattice spacing of the background (room-sized) mesh, metres."""
     background_max_lattice_side: int = 128
     """Cap on background lattice vertices per side (128^3 = 2 M occupancy queries)."""
+    clip_region: str = "observed"
+    """What of an object's bounding cube is meshed (beyond the paper, which meshes the whole cube
+    its grids span: 'cube'). 'box': the object's box, the surface cut open at its faces; the model
+    was never supervised outside it, and what it holds there (a slab of the table under a banana)
+    is spurious. 'observed' (default): the box grown to cover every voxel of the object's cloud
+    seen in `objects.cloud_min_frames` frames plus `objects.box_margin_frac`, since the box keeps
+    only the cloud's large components and so can miss real parts (a table's legs)."""
+    clip_margin_m: float = 0.0
+    """Margin added on every side of the clip region ('box', 'observed'), metres: boxes can miss
+    thin parts of an object that the model still completes (a mug's handle)."""
+    min_component_area_frac: float = 0.01
+    """Drop each connected piece of an object's mesh whose area is below this fraction of its
+    largest piece's (0 = keep all, the paper): floaters in free space are small blobs detached
+    from the surface. Measured on the tabletop demo (docs/quality.md): 0.05 also drops real
+    parts that come out detached (a chair's legs: seen completion 0.48 -> 1.74 cm), 0.01 only
+    floaters (the table's seen accuracy 1.53 -> 1.24 cm, no completion lost)."""
+    report_min_training_steps: int = 40
+    """An object that ends without a mesh after fewer optimisation steps than this is reported as
+    created too late (objects.json, the run summary) rather than as a model with no surface; it
+    changes only the wording of that report."""
 
 
 @dataclasses.dataclass
@@ -472,11 +494,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         "meshing": {"voxel_size_m": 0.01},
     },
     "paper": {},
+    # The paper's behaviour wherever this project goes beyond it (issue 13), so its numbers can be
+    # reproduced: one entry per extension. Combine with another preset: "fast+paper-faithful".
+    "paper-faithful": {
+        "meshing": {"clip_region": "cube", "min_component_area_frac": 0.0},
+    },
 }
 
 
 BACKGROUND_MODELS = ("grid", "mlp")
 """Values of background.model."""
+CLIP_REGIONS = ("cube", "box", "observed")
+"""Values of meshing.clip_region."""
 
 
 class ConfigError(ValueError):
@@ -535,12 +564,13 @@ def _coerce(hint, value, where: str):
 
 def load_config(source: str | os.PathLike | dict | None = None, preset: str | None = None,
                 **overrides) -> MapperConfig:
-    """Defaults, then a named preset, then a JSON file or dict, then keyword overrides."""
+    """Defaults, then a named preset (or several joined by '+', applied left to right: 'fast+paper-faithful'),
+    then a JSON file or dict, then keyword overrides."""
     config = MapperConfig()
-    if preset is not None:
-        if preset not in PRESETS:
-            raise ConfigError(f"unknown preset {preset!r} (valid: {', '.join(PRESETS)})")
-        config = _merge(MapperConfig, config, PRESETS[preset], f"preset {preset}")
+    for name in preset.split("+") if preset else ():
+        if name not in PRESETS:
+            raise ConfigError(f"unknown preset {name!r} (valid: {', '.join(PRESETS)}, or several joined by '+')")
+        config = _merge(MapperConfig, config, PRESETS[name], f"preset {name}")
     if source is not None:
         where = "config"
         if not isinstance(source, dict):
@@ -597,6 +627,14 @@ def validate(config: MapperConfig) -> None:
     for name, value in positive.items():
         if value <= 0:
             raise ConfigError(f"{name}: must be positive, got {value}")
+    if not config.meshing.clip_margin_m >= 0:
+        raise ConfigError(f"meshing.clip_margin_m: must be at least 0, got {config.meshing.clip_margin_m}")
+    if config.meshing.report_min_training_steps < 0:
+        raise ConfigError(f"meshing.report_min_training_steps: must be at least 0, got "
+                          f"{config.meshing.report_min_training_steps}")
+    if config.meshing.clip_region not in CLIP_REGIONS:
+        raise ConfigError(f"meshing.clip_region: must be one of {', '.join(CLIP_REGIONS)}, got "
+                          f"{config.meshing.clip_region!r}")
     priors = config.priors
     if priors.mode not in ("auto", "gt"):
         raise ConfigError(f"priors.mode: must be 'auto' or 'gt', got {priors.mode!r}")
@@ -608,6 +646,7 @@ def validate(config: MapperConfig) -> None:
     if not 0.0 <= priors.synthesis_fraction < 1.0:
         raise ConfigError(f"priors.synthesis_fraction: must be in [0, 1), got {priors.synthesis_fraction}")
     fractions = {"objects.pause_loss_range_frac": (config.objects.pause_loss_range_frac, math.inf),
+                 "meshing.min_component_area_frac": (config.meshing.min_component_area_frac, 1.0),
                  "objects.cloud_min_component_frac": (config.objects.cloud_min_component_frac, 1.0),
                  "objects.cloud_edge_window_px": (config.objects.cloud_edge_window_px, math.inf),
                  "objects.cloud_min_neighbours": (config.objects.cloud_min_neighbours, 26)}

@@ -19,9 +19,10 @@ import numpy as np
 from engine.config import MapperConfig
 from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
 from engine.library.store import LibraryError
-from engine.meshing import extract_mesh
+from engine.meshing import extract, extract_mesh
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
-from engine.objects import ObjectRecord
+from engine.object_report import OBJECTS_REPORT, Sighting, object_status, record_sightings
+from engine.objects import ObjectRecord, box_in_cube, cube_transform
 from engine.preprocess import clean_frame
 from engine.priors import ObjectPriors, load_entries
 from engine.training import ModelGroup, RayDraw, sync
@@ -72,6 +73,9 @@ class Mapper:
         self.kernel_loss = config.loss.kernel()
         self.adamw = config.optim.adamw()
         self._skipped_reported: set[int] = set()
+        self.sightings: dict[int, Sighting] = {}
+        self.object_names = {int(info.instance_id): info.name for info in ground_truth or ()}
+        self._extractions: dict = {}
         self.priors = None
         if config.priors.library or library_entries is not None:
             entries = library_entries if library_entries is not None else load_entries(config.priors.library, spec)
@@ -190,6 +194,7 @@ class Mapper:
 
         start = time.perf_counter()
         report = self.clouds.integrate(depth, instance, self.intrinsics, frame.T_wc)
+        record_sightings(self.sightings, frame_index, report.pixel_counts, config.objects.min_mask_pixels)
         created, grew = self._update_boxes(self.clouds, report.grew, self.objects_group, frame_index, False)
         skipped = {int(i): int(n) for i, n in report.pixel_counts.items()
                    if n < config.objects.min_mask_pixels and int(i) not in self.records}
@@ -269,6 +274,8 @@ class Mapper:
             draw = RayDraw(self.store.arrays(), keyframe_slots, keyframe_boxes, intrinsics,
                            sampling.surface_band_m / 3.0, self.config.seed, self.step_count, sampling.near_limit_m)
             losses = group.step([record.slot for record in group_records], ids, self.kernel_loss, self.adamw, draw)
+            for record in group_records:
+                record.trained_steps += 1
             if step == self.config.optim.steps_per_frame - 1:
                 pending.append(losses)
         return {instance_id: terms for losses in pending for instance_id, terms in losses.by_id().items()}
@@ -308,6 +315,7 @@ class Mapper:
             "records": [record.to_json() for record in self.records.values()],
             "background_record": None if self.background_record is None else self.background_record.to_json(),
             "keyframes": self.keyframes.state(),
+            "sightings": {str(i): sighting.to_json() for i, sighting in self.sightings.items()},
         }
         if self.priors is not None:
             header["priors"] = self.priors.state()
@@ -329,18 +337,38 @@ class Mapper:
         background = header["background_record"]
         self.background_record = None if background is None else ObjectRecord.from_json(background)
         self.keyframes.load_state(header["keyframes"])
+        self.sightings = {int(i): Sighting(**data) for i, data in header.get("sightings", {}).items()}
         if self.priors is not None:
             self.priors.load_state(header.get("priors", {}))
 
     # ------------------------------------------------------------------ meshes and reports
     def meshes(self, warp_device: str = "cpu") -> dict:
-        """instance id -> coloured world-frame mesh (None where a model holds no surface yet)."""
+        """instance id -> coloured world-frame mesh (None where a model holds no surface yet), cut to
+        the region meshing.clip_region names."""
         meshing = self.config.meshing
-        meshes = {}
+        self._extractions = {}
         for instance_id, record in sorted(self.records.items()):
-            meshes[instance_id] = extract_mesh(self.objects_group, record.slot, meshing.voxel_size_m,
-                                               meshing.max_lattice_side, warp_device)
-        return meshes
+            region = None if meshing.clip_region == "cube" else self._mesh_region(record)
+            self._extractions[instance_id] = extract(self.objects_group, record.slot, meshing.voxel_size_m,
+                                                     meshing.max_lattice_side, warp_device, region=region,
+                                                     min_component_area_frac=meshing.min_component_area_frac)
+        return {instance_id: extraction.mesh for instance_id, extraction in self._extractions.items()}
+
+    def _mesh_region(self, record: ObjectRecord) -> np.ndarray:
+        """The part of `record`'s unit cube its mesh may occupy (meshing.clip_region 'box' or
+        'observed'), cube coordinates (lower xyz, upper xyz)."""
+        lower, upper = record.lower, record.upper
+        cloud = self.clouds.cloud(record.instance_id) if self.config.meshing.clip_region == "observed" else None
+        if cloud is not None:
+            seen = cloud.frames >= self.config.objects.cloud_min_frames
+            if seen.any():
+                points = cloud.points[seen] @ record.rotation.T + record.translation
+                margin = self.config.objects.box_margin_frac * (points.max(axis=0) - points.min(axis=0)) \
+                    + 0.5 * cloud.voxel_size
+                lower = np.minimum(lower, points.min(axis=0) - margin)
+                upper = np.maximum(upper, points.max(axis=0) + margin)
+        margin = self.config.meshing.clip_margin_m
+        return box_in_cube(cube_transform(record.lower, record.upper), lower - margin, upper + margin)
 
     def background_mesh(self, warp_device: str = "cpu"):
         """The background model's world-frame mesh (None when disabled or without a surface yet)."""
@@ -354,9 +382,31 @@ class Mapper:
         """The objects' records (boxes, object frames, library entries), by instance id."""
         return [self.records[instance_id] for instance_id in sorted(self.records)]
 
+    def object_report(self) -> dict:
+        """objects.json: every object seen or in the ground truth, whether it got a mesh at the last
+        `meshes()` call and why not (engine.object_report)."""
+        rows = []
+        for instance_id in sorted(set(self.sightings) | set(self.records) | set(self.object_names)):
+            record = self.records.get(instance_id)
+            extraction = self._extractions.get(instance_id)
+            has_mesh = extraction is not None and extraction.mesh is not None
+            row = object_status(self.sightings.get(instance_id), record, has_mesh,
+                                "" if extraction is None else extraction.why_empty(), self.frames_seen, self.config)
+            if extraction is not None:
+                row["faces"] = 0 if extraction.mesh is None else len(extraction.mesh.faces)
+                row["components_dropped"] = extraction.components_dropped
+                row["area_dropped_m2"] = extraction.area_dropped_m2
+            rows.append({"instance_id": instance_id, "name": self.object_names.get(instance_id), **row})
+        return {"frames": self.frames_seen, "objects": rows,
+                "without_mesh": [row["instance_id"] for row in rows if row["status"] != "mesh"]}
+
     def report(self) -> dict:
-        """priors.json (with a library): per object, retrieval/registration attempts and the entry used."""
-        return {} if self.priors is None else {"priors.json": self.priors.report()}
+        """objects.json (which objects have a mesh, why the others do not) and, with a library,
+        priors.json (per object, retrieval/registration attempts and the entry used)."""
+        reports = {OBJECTS_REPORT: self.object_report()}
+        if self.priors is not None:
+            reports["priors.json"] = self.priors.report()
+        return reports
 
 
 def create(config: MapperConfig, sequence, warp_device: str = "cpu") -> Mapper:

@@ -1,36 +1,125 @@
-"""Coloured meshes from object models: occupancy on a lattice -> marching cubes -> colour MLP."""
+"""Coloured meshes from object models: occupancy on a lattice -> marching cubes -> colour MLP.
+
+An object's lattice can cover a region of its cube only (`region`: its box, cube coordinates) rather
+than the whole bounding cube the grids span. The region's lattice is the whole cube's lattice cut
+to the nodes around the region, not padded there, so the surface ends open at the region's faces
+(no cap closes it), as a TSDF volume cropped to the box does, and is the whole-cube mesh inside.
+Small disconnected pieces are then dropped by `drop_small_components`' rule.
+"""
+import dataclasses
+
 import numpy as np
 import trimesh
 
 from engine.objects import cube_to_world
+from kernels.host.marching_cubes import OCCUPANCY_LEVEL
 from kernels.warp.marching_cubes import marching_cubes
+
+MIN_LATTICE_SIDE = 8
+"""Fewest lattice vertices along an axis (a sliver of a box still gets a few cells)."""
+
+
+@dataclasses.dataclass
+class Extraction:
+    """One model's mesh and what became of the lattice on the way."""
+
+    mesh: trimesh.Trimesh | None
+    """World-frame, vertex-coloured; None when nothing is left (see the fields below)."""
+    occupancy_min: float
+    """Smallest occupancy on the lattice."""
+    occupancy_max: float
+    """Largest occupancy on the lattice (below OCCUPANCY_LEVEL: the model holds no surface there)."""
+    components_dropped: int = 0
+    """Disconnected pieces removed by the small-component rule."""
+    area_dropped_m2: float = 0.0
+    """Their total area, m^2."""
+
+    def why_empty(self) -> str:
+        """Why `mesh` is None, in words (empty string when there is a mesh)."""
+        if self.mesh is not None:
+            return ""
+        if self.occupancy_max <= OCCUPANCY_LEVEL:
+            return f"no surface: occupancy below {OCCUPANCY_LEVEL} everywhere in its box (max {self.occupancy_max:.2f})"
+        if self.occupancy_min > OCCUPANCY_LEVEL:
+            return f"no surface: occupancy above {OCCUPANCY_LEVEL} everywhere in its box (min {self.occupancy_min:.2f})"
+        return "no surface left after dropping small components"
 
 
 def lattice_side(world_to_cube: np.ndarray, voxel_size_m: float, max_side: int) -> int:
     """Lattice vertices per side for a cube of the transform's size at `voxel_size_m` spacing."""
     cube_side_m = 1.0 / np.linalg.norm(world_to_cube[:, :3], axis=1).max()
-    return int(np.clip(np.ceil(cube_side_m / voxel_size_m) + 1, 8, max_side))
+    return int(np.clip(np.ceil(cube_side_m / voxel_size_m) + 1, MIN_LATTICE_SIDE, max_side))
 
 
-def extract_mesh(group, slot: int, voxel_size_m: float, max_side: int = 256,
-                 warp_device: str = "cpu") -> trimesh.Trimesh | None:
+def region_indices(region: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """First and last node index along each axis of the cube lattice of `side` nodes covering
+    `region` (lower xyz, upper xyz, cube coordinates): the nodes of the whole-cube lattice, so a
+    clipped mesh is the unclipped one inside the region."""
+    cells = side - 1
+    first = np.clip(np.floor(np.asarray(region[:3]) * cells + 1e-9), 0, cells - 1).astype(int)
+    last = np.clip(np.ceil(np.asarray(region[3:]) * cells - 1e-9), first + 1, cells).astype(int)
+    return first, last
+
+
+def drop_small_components(mesh: trimesh.Trimesh, min_area_frac: float) -> tuple[trimesh.Trimesh, int, float]:
+    """Remove every connected piece whose area is below `min_area_frac` of the largest piece's
+    (floaters: blobs the model left in free space, detached from the object's surface).
+
+    Returns (kept mesh, pieces dropped, area dropped in m^2); `min_area_frac` 0 keeps everything."""
+    if min_area_frac <= 0 or len(mesh.faces) == 0:
+        return mesh, 0, 0.0
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    areas = np.bincount(labels, weights=mesh.area_faces)
+    small = areas < min_area_frac * areas.max()
+    if not small.any():
+        return mesh, 0, 0.0
+    keep = ~small[labels]
+    kept = mesh.submesh([np.flatnonzero(keep)], append=True)
+    return kept, int(small.sum()), float(areas[small].sum())
+
+
+def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_device: str = "cpu",
+            region: np.ndarray | None = None, min_component_area_frac: float = 0.0) -> Extraction:
     """The 0.5-level set of one model's occupancy, in world coordinates, vertex-coloured.
 
-    Returns None when the model holds no surface (every lattice value on one side of 0.5).
+    region: the part of the model's unit cube to mesh (lower xyz, upper xyz, cube coordinates;
+    `engine.objects.box_in_cube` of the object's box): the mesh is cut open at the first lattice
+    planes on or outside its faces (at most one lattice spacing beyond them). None: the whole
+    cube, closed at its faces (the paper's extraction).
+    min_component_area_frac: see `drop_small_components`.
     """
     world_to_cube = group.models.transforms([slot])[0]
-    n = lattice_side(world_to_cube, voxel_size_m, max_side)
-    axis = np.linspace(0.0, 1.0, n)
-    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    side = lattice_side(world_to_cube, voxel_size_m, max_side)
+    clipped = region is not None
+    first, last = region_indices(region, side) if clipped else (np.zeros(3, int), np.full(3, side - 1))
+    axes = [np.arange(first[i], last[i] + 1) / (side - 1) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     occupancy, _ = group.kernels.query_points(group.models, grid, slot, points_are_world=False, with_color=False)
-    lattice_to_cube = np.diag([1.0 / (n - 1)] * 3 + [1.0])
+    occupancy = np.asarray(occupancy).reshape(tuple(last - first + 1))
+    lattice_to_cube = np.diag([1.0 / (side - 1)] * 3 + [1.0])
+    lattice_to_cube[:3, 3] = first / (side - 1)
     lattice_to_world = cube_to_world(world_to_cube) @ lattice_to_cube
-    vertices, faces = marching_cubes(occupancy.reshape(n, n, n), lattice_to_world, device=warp_device)
+    result = Extraction(None, float(occupancy.min()), float(occupancy.max()))
+    # Unpadded, the surface stops at the lattice's faces: a cut at the box, not a cap.
+    vertices, faces = marching_cubes(occupancy, lattice_to_world, pad=not clipped, device=warp_device)
     if len(faces) == 0:
-        return None
-    _, rgb = group.kernels.query_points(group.models, vertices, slot, points_are_world=True, with_color=True)
+        return result
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    mesh, result.components_dropped, result.area_dropped_m2 = drop_small_components(mesh, min_component_area_frac)
+    if len(mesh.faces) == 0:
+        return result
+    _, rgb = group.kernels.query_points(group.models, np.asarray(mesh.vertices), slot, points_are_world=True,
+                                        with_color=True)
     colors = np.concatenate([np.clip(np.rint(rgb * 255), 0, 255), np.full((len(rgb), 1), 255)], axis=1)
-    return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors.astype(np.uint8), process=False)
+    mesh.visual.vertex_colors = colors.astype(np.uint8)
+    result.mesh = mesh
+    return result
+
+
+def extract_mesh(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_device: str = "cpu",
+                 region: np.ndarray | None = None, min_component_area_frac: float = 0.0) -> trimesh.Trimesh | None:
+    """`extract(...).mesh`: the mesh alone (None when the model holds no surface)."""
+    return extract(group, slot, voxel_size_m, max_side, warp_device, region, min_component_area_frac).mesh
 
 
 def scene_mesh(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:

@@ -22,6 +22,8 @@ class ObjectRecord:
     """World -> object translation."""
     last_seen_frame: int = -1
     growths: int = 0
+    trained_steps: int = 0
+    """Optimisation steps the model took part in (not paused)."""
     paused: bool = False
     loss_history: list = dataclasses.field(default_factory=list)
     """Total loss of the last few frames (for pausing converged objects)."""

@@ -13,6 +13,8 @@ Run folder:
   timings.json           per-frame milliseconds by phase (data, warp, optimisation, meshing) and means
   losses.jsonl           per frame: loss terms (depth, colour, mask, total) of every object
   checkpoint.npz         latest method state (methods that resume: ours), for --resume
+  objects.json           ours: every object seen or in the ground truth, whether it got a mesh and
+                         why not (engine/object_report.py; the CLI's summary lists those without)
   priors.json            with a library (priors.library): per object, retrieval/registration
                          attempts and the entry it was initialised from (method report)
   meshes_frame_<i>/      intermediate meshes when meshing.every_n_frames > 0 (methods with snapshots)
@@ -52,6 +54,8 @@ class RunResult:
     frames: int
     meshes: dict
     timings: dict
+    reports: dict = dataclasses.field(default_factory=dict)
+    """The method's extra outputs written to the run folder (file name -> JSON), e.g. objects.json."""
 
 
 def _write_mesh(path: Path, mesh: trimesh.Trimesh) -> None:
@@ -181,7 +185,8 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
         save_checkpoint()
     else:
         write_losses()
-    for name, content in mapper.report().items():
+    reports = mapper.report()
+    for name, content in reports.items():
         write_json(out_dir / name, content)
     timings = {"per_frame": per_frame, "mean": _summary(per_frame), "final_meshing_ms": final_meshing_ms,
                "frames": total, "method": method, "backend": config.backend}
@@ -191,7 +196,7 @@ def reconstruct(dataset, out_dir, *, config: MapperConfig, method: str = "ours",
     plot_run(out_dir)
     if recorder is not None:
         recorder.finish(out_dir)
-    return RunResult(out_dir, total, meshes, timings)
+    return RunResult(out_dir, total, meshes, timings, reports)
 
 
 def _due(every: int, index: int, total: int) -> bool:
@@ -205,7 +210,7 @@ def _remove_previous_outputs(out_dir: Path) -> None:
     if not out_dir.is_dir():
         return
     for name in ("checkpoint.npz", "scene.ply", "background.ply", "timings.json", "losses.jsonl", "config.json",
-                 "priors.json", "scene.glb"):
+                 "priors.json", "objects.json", "scene.glb"):
         (out_dir / name).unlink(missing_ok=True)
     for folder in [out_dir / "meshes", out_dir / "eval", out_dir / "plots", *out_dir.glob("meshes_frame_*")]:
         if folder.is_dir():

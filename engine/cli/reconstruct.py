@@ -1,6 +1,7 @@
 """Reconstruct a sequence object by object: `priormap-reconstruct DATASET --out RUN_DIR` (`tools/reconstruct.py`).
 
-Writes RUN_DIR/config.json (resolved), meshes/obj_<id>.ply, scene.ply, timings.json, losses.jsonl
+Writes RUN_DIR/config.json (resolved), meshes/obj_<id>.ply, scene.ply, timings.json, losses.jsonl,
+objects.json (ours: objects without a mesh and why, also printed)
 and checkpoint.npz; see engine/run.py.
 """
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 from engine.config import ConfigError, MapperConfig, load_config
 from engine.datasets import LAYOUTS, DatasetError
 from engine.methods.base import METHODS
+from engine.object_report import OBJECTS_REPORT, summary_lines
 from engine.run import RunError, reconstruct
 from engine.viewer import ViewerError, open_run_recorder
 from kernels.common.errors import BackendUnavailable
@@ -31,8 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of every random draw (integer)")
     parser.add_argument("--config", default=None,
                         help="JSON file with MapperConfig fields to override (partial; see engine/config.py)")
-    parser.add_argument("--preset", choices=("paper", "fast"), default="paper",
-                        help="paper: the paper's settings; fast: reduced rays/steps for a 2-core CPU demo")
+    parser.add_argument("--preset", default="paper",
+                        help="paper: the paper's settings (with this project's extensions beyond it); fast: reduced "
+                             "rays/steps for a 2-core CPU demo; paper-faithful: the paper's behaviour where this "
+                             "project goes beyond it; several join with '+' (fast+paper-faithful)")
     parser.add_argument("--layout", choices=("auto", *LAYOUTS), default="auto",
                         help="dataset layout (auto-detected by default)")
     parser.add_argument("--intrinsics", default=None,
@@ -108,8 +112,10 @@ def main(argv: list[str] | None = None) -> int:
     mean = result.timings["mean"]
     print(f"reconstructed {result.frames} frames, {sum(m is not None for m in result.meshes.values())} object meshes, "
           f"{mean.get('total_ms', 0):.1f} ms/frame")
+    for line in summary_lines(result.reports.get(OBJECTS_REPORT, {})):
+        print(f"  {line}")
     for name in ("config.json", "meshes", "scene.ply", "scene.glb", "timings.json", "losses.jsonl", "checkpoint.npz",
-                 "priors.json"):
+                 OBJECTS_REPORT, "priors.json"):
         path = result.out_dir / name
         if path.exists():
             print(f"  {path}")

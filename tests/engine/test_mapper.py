@@ -69,6 +69,62 @@ def test_run_folder_contents(full_run):
         assert last["losses"][key][3] < first["losses"][key][3], "the total loss of every model falls"
 
 
+def test_objects_json_lists_every_object_with_its_mesh(full_run, smoke_scene):
+    out, result = full_run
+    report = json.loads((out / "objects.json").read_text())
+    gt_ids = {info.instance_id for info in open_sequence(smoke_scene / "seq0").objects}
+    assert {row["instance_id"] for row in report["objects"]} == gt_ids
+    for row in report["objects"]:
+        assert row["status"] == "mesh" and row["faces"] == len(result.meshes[row["instance_id"]].faces)
+        assert 0 < row["trained_steps"] <= FRAMES * SMALL["optim"]["steps_per_frame"]
+        assert row["sighting"]["frames_over_threshold"] > 0
+    assert report["without_mesh"] == [] and report["frames"] == FRAMES
+
+
+def test_meshes_are_clipped_to_the_region_clip_region_names(full_run, smoke_scene):
+    """The run's final state re-meshed with each meshing.clip_region: 'box' keeps every vertex in
+    the object's box, 'observed' in the box grown over the object's seen voxels, 'cube' (the
+    paper) leaves parts outside the box."""
+    import dataclasses
+
+    from engine import checkpoint
+    from engine.backend import select
+    from engine.mapper import Mapper
+    from engine.meshing import lattice_side
+    from engine.objects import box_in_cube, cube_transform
+
+    out, _ = full_run
+    config = load_config(SMALL)
+    sequence = open_sequence(smoke_scene / "seq0")
+    mapper = Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
+                    warp_device=select(config.backend).warp_device)
+    arrays, header = checkpoint.load(out / "checkpoint.npz")
+    mapper.load_state_dict(arrays, header["mapper"])
+    meshes = {}
+    for region in ("cube", "box", "observed"):
+        mapper.config = dataclasses.replace(config, meshing=dataclasses.replace(config.meshing, clip_region=region))
+        meshes[region] = mapper.meshes()
+    outside_box = 0
+    for instance_id, record in mapper.records.items():
+        world_to_cube = record.world_to_cube()
+
+        def in_cube(mesh):
+            return np.asarray(mesh.vertices) @ world_to_cube[:, :3].T + world_to_cube[:, 3]
+
+        box = box_in_cube(cube_transform(record.lower, record.upper), record.lower, record.upper)
+        observed = mapper._mesh_region(record)  # the mapper's config says 'observed' now
+        assert np.all(observed[:3] <= box[:3] + 1e-12) and np.all(observed[3:] >= box[3:] - 1e-12)
+        # The cut lies on the first lattice plane on or outside each face: within one spacing.
+        spacing = 1.0 / (lattice_side(world_to_cube, config.meshing.voxel_size_m, config.meshing.max_lattice_side) - 1)
+        for region, bounds in (("box", box), ("observed", observed)):
+            points = in_cube(meshes[region][instance_id])
+            assert np.all(points >= bounds[:3] - spacing - 1e-9), (region, instance_id)
+            assert np.all(points <= bounds[3:] + spacing + 1e-9), (region, instance_id)
+        points = in_cube(meshes["cube"][instance_id])
+        outside_box += int(np.any((points < box[:3] - 2 * spacing) | (points > box[3:] + 2 * spacing)))
+    assert outside_box >= 1, "the paper's extraction meshes parts outside the box"
+
+
 def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, monkeypatch):
     from engine import mapper as mapper_module
 
@@ -108,6 +164,10 @@ def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, 
         assert row_a["created"] == row_b["created"] and row_a["grew"] == row_b["grew"]
     for key, value in losses_a[-1]["losses"].items():
         assert abs(losses_b[-1]["losses"][key][3] - value[3]) < 0.1 * value[3], key
+    # The mask sightings and training step counts behind objects.json survive the resume.
+    facts = lambda run: [(row["sighting"], row["trained_steps"], row["created_frame"])  # noqa: E731
+                         for row in json.loads((run / "objects.json").read_text())["objects"]]
+    assert facts(out) == facts(interrupted)
 
 
 def test_resume_refuses_a_different_config(full_run, smoke_scene):
@@ -192,6 +252,14 @@ def test_small_objects_are_skipped_with_a_log_line(smoke_scene, tmp_path):
     assert any("instance 3 skipped" in line for line in lines), lines
     assert sum("instance 3 skipped" in line for line in lines) == 1, "logged once, not every frame"
     assert not (tmp_path / "run" / "meshes" / "obj_3.ply").exists()
+    report = json.loads((tmp_path / "run" / "objects.json").read_text())
+    rows = {row["instance_id"]: row for row in report["objects"]}
+    assert rows[3]["status"] == "below_pixel_threshold" and rows[3]["sighting"]["max_mask_pixels"] <= 60
+    assert 3 in report["without_mesh"]
+    for instance_id, row in rows.items():  # 4 steps: the others have a mesh or are reported as too young
+        has_file = (tmp_path / "run" / "meshes" / f"obj_{instance_id}.ply").exists()
+        assert (row["status"] == "mesh") == has_file, row
+        assert row["status"] in ("mesh", "below_pixel_threshold", "too_few_steps"), row
 
 
 def test_reader_errors_surface_unchanged(smoke_scene, tmp_path):

@@ -1,0 +1,95 @@
+"""Mesh extraction (engine.meshing) on analytic occupancy fields: box clipping, the small-component
+rule and the reasons for an empty mesh. The model is a stub (no Taichi kernel is compiled)."""
+import types
+
+import numpy as np
+import pytest
+
+from engine.meshing import drop_small_components, extract, lattice_side
+from engine.objects import box_in_cube, cube_to_world, cube_transform
+
+LOWER, UPPER = np.array([0.0, 0.0, 0.0]), np.array([0.2, 0.1, 0.1])
+"""Object box, metres: its bounding cube spans y and z from -0.05 to 0.15, room for parts outside the box."""
+CENTRE, RADIUS = np.array([0.1, 0.05, 0.05]), 0.03
+VOXEL = 0.004
+
+
+def stub_group(occupancy_of_world_points):
+    """A ModelGroup look-alike whose model is `occupancy_of_world_points` ([N, 3] -> [N]) over the box's cube."""
+    world_to_cube = cube_transform(LOWER, UPPER)
+    cube_to_world_map = cube_to_world(world_to_cube)
+
+    def query_points(models, points, slot, points_are_world, with_color):
+        points = np.asarray(points, np.float64)
+        world = points if points_are_world else points @ cube_to_world_map[:3, :3].T + cube_to_world_map[:3, 3]
+        return occupancy_of_world_points(world), np.full((len(points), 3), 0.5)
+
+    models = types.SimpleNamespace(transforms=lambda slots: world_to_cube[None])
+    return types.SimpleNamespace(models=models, kernels=types.SimpleNamespace(query_points=query_points))
+
+
+def sphere(points, centre=CENTRE, radius=RADIUS):
+    return np.linalg.norm(points - centre, axis=1) < radius
+
+
+def object_with_spurious_parts(points):
+    """A sphere inside the box, a rod from it through the box's y = 0 face, and a slab below the
+    box (inside the cube) as a model leaves where it was never supervised."""
+    rod = (np.abs(points[:, 0] - CENTRE[0]) < 0.01) & (np.abs(points[:, 2] - CENTRE[2]) < 0.01) & \
+        (points[:, 1] > -0.03) & (points[:, 1] < CENTRE[1])
+    slab = (points[:, 1] > -0.045) & (points[:, 1] < -0.035) & (points[:, 2] > 0.0) & (points[:, 2] < 0.1)
+    return (sphere(points) | rod | slab).astype(np.float32)
+
+
+def box_region():
+    return box_in_cube(cube_transform(LOWER, UPPER), LOWER, UPPER)
+
+
+def test_clipped_mesh_lies_in_the_box_and_is_cut_open_at_its_faces():
+    group = stub_group(object_with_spurious_parts)
+    clipped = extract(group, 0, VOXEL, region=box_region()).mesh
+    whole = extract(group, 0, VOXEL).mesh
+    spacing = (UPPER - LOWER).max() / (lattice_side(cube_transform(LOWER, UPPER), VOXEL, 256) - 1)
+    vertices = np.asarray(clipped.vertices)
+    # Cut at the whole-cube lattice's first node plane on or outside each box face.
+    assert np.all(vertices >= LOWER - spacing - 1e-9) and np.all(vertices <= UPPER + spacing + 1e-9)
+    assert np.asarray(whole.vertices)[:, 1].min() < -0.03, "unclipped, the slab below the box is meshed"
+    # The rod crosses the y = 0 face: the surface ends at the cut plane, open (no face lies in it).
+    cut = vertices[:, 1].min()
+    assert -spacing - 1e-9 <= cut <= 0.0
+    in_plane = np.all(np.abs(vertices[clipped.faces][:, :, 1] - cut) < 1e-9, axis=1)
+    assert not in_plane.any(), "the cut is left open, not capped"
+    assert not clipped.is_watertight and whole.is_watertight
+    sphere_area = 4 * np.pi * RADIUS ** 2
+    assert sphere_area < clipped.area < sphere_area + 2 * np.pi * 0.02 * CENTRE[1] + 0.1 * sphere_area
+    # Inside the box the clipped mesh is the unclipped one (same lattice nodes): every clipped
+    # vertex is a vertex of the whole mesh.
+    distance = np.min(np.linalg.norm(vertices[:, None] - np.asarray(whole.vertices)[None, ::1], axis=2), axis=1)
+    assert distance.max() < 1e-9
+
+
+def test_small_disconnected_pieces_are_dropped_by_area_fraction():
+    floater_centre, floater_radius = np.array([0.16, 0.08, 0.08]), 0.005  # (0.005 / 0.03)^2 = 2.8 % of the area
+    group = stub_group(lambda p: (sphere(p) | sphere(p, floater_centre, floater_radius)).astype(np.float32))
+    kept = extract(group, 0, 0.002, region=box_region(), min_component_area_frac=0.0)
+    filtered = extract(group, 0, 0.002, region=box_region(), min_component_area_frac=0.05)
+    assert len(kept.mesh.split(only_watertight=False)) == 2 and kept.components_dropped == 0
+    assert filtered.components_dropped == 1 and len(filtered.mesh.split(only_watertight=False)) == 1
+    assert np.linalg.norm(np.asarray(filtered.mesh.vertices) - floater_centre, axis=1).min() > 0.01
+    assert filtered.area_dropped_m2 == pytest.approx(kept.mesh.area - filtered.mesh.area, rel=1e-9)
+    # A threshold below the floater's share keeps it.
+    assert extract(group, 0, 0.002, region=box_region(), min_component_area_frac=0.01).components_dropped == 0
+
+
+def test_drop_small_components_keeps_a_single_piece_whole():
+    group = stub_group(lambda p: sphere(p).astype(np.float32))
+    mesh = extract(group, 0, VOXEL).mesh
+    kept, dropped, area = drop_small_components(mesh, 0.5)
+    assert kept is mesh and dropped == 0 and area == 0.0
+
+
+@pytest.mark.parametrize("value, words", [(0.2, "below"), (0.9, "above")])
+def test_an_empty_mesh_says_why(value, words):
+    extraction = extract(stub_group(lambda p: np.full(len(p), value, np.float32)), 0, VOXEL, region=box_region())
+    assert extraction.mesh is None
+    assert words in extraction.why_empty() and f"{value:.2f}" in extraction.why_empty()
