@@ -52,7 +52,7 @@ def deepest_penetration(meshes: dict[str, trimesh.Trimesh], supports: dict[str, 
     return worst, where
 
 
-@pytest.mark.parametrize("preset", ["smoke", "tabletop", "room"])
+@pytest.mark.parametrize("preset", ["smoke", "tabletop", "room", "cluster"])
 def test_every_preset_renders_and_objects_do_not_interpenetrate(preset_scenes, preset):
     result = preset_scenes[preset]
     sequence_dir = result.sequence_dirs[0]
@@ -76,6 +76,46 @@ def test_objects_on_a_table_stand_on_its_top(preset_scenes):
     assert len(on_table) >= 8
     for name in on_table:
         assert meshes[name].bounds[0, 2] == pytest.approx(table_top, abs=0.003), name
+
+
+CLUSTER_CLOSE_PAIRS = [("mug_1", "bottle_1"), ("bottle_1", "can_1"), ("bowl_1", "toy_1"), ("mug_2", "book_1")]
+"""Neighbours of the cluster preset placed 1-2 mm apart, surface to surface, at seed 0."""
+
+
+def surface_gap(a: trimesh.Trimesh, b: trimesh.Trimesh) -> float:
+    """Smallest distance between two surfaces (dense samples and vertices of each against the other), metres."""
+    def one_way(source, target):
+        points, _ = trimesh.sample.sample_surface(source, 100_000, seed=0)
+        points = np.concatenate([points, source.vertices]).astype(np.float32)
+        return float(_raycasting(target).compute_distance(o3d.core.Tensor(points)).numpy().min())
+    return min(one_way(a, b), one_way(b, a))
+
+
+def test_cluster_preset_packs_objects_1_to_2_mm_apart_and_stacks_a_pair():
+    from scenes.layout import object_box
+
+    objects = {o.name: o for o in build_objects(load_spec("cluster"), seed=0)}
+    meshes = {name: o.asset.mesh.copy().apply_transform(o.T_world_object) for name, o in objects.items()}
+    for a, b in CLUSTER_CLOSE_PAIRS:
+        assert 0.001 <= surface_gap(meshes[a], meshes[b]) <= 0.002, (a, b, surface_gap(meshes[a], meshes[b]))
+    # Every tabletop object has a neighbour whose box is at most 2 mm away (the rows are packed).
+    boxes = {name: object_box(o.asset.mesh.bounds, o.T_world_object) for name, o in objects.items()}
+    on_table = [name for name, o in objects.items() if o.spec.on == "table_1"]
+    assert len(on_table) == 8
+    for a in on_table:
+        gaps = []
+        for b in on_table:
+            if b != a:
+                lo = np.maximum(boxes[b].centre - boxes[b].half - (boxes[a].centre + boxes[a].half), 0)
+                hi = np.maximum(boxes[a].centre - boxes[a].half - (boxes[b].centre + boxes[b].half), 0)
+                gaps.append(np.linalg.norm(np.maximum(lo, hi)))
+        assert min(gaps) <= 0.002, (a, min(gaps))
+    # The stacked pair: the can stands on the book's top, inside its footprint.
+    can, book = meshes["can_2"], meshes["book_1"]
+    assert objects["can_2"].spec.on == "book_1"
+    assert can.bounds[0, 2] == pytest.approx(book.bounds[1, 2], abs=1e-6)
+    assert np.all(can.bounds[0, :2] > book.bounds[0, :2]) and np.all(can.bounds[1, :2] < book.bounds[1, :2])
+    assert book.bounds[0, 2] == pytest.approx(meshes["table_1"].bounds[1, 2], abs=1e-6)
 
 
 def test_settled_objects_rest_without_interpenetration(tmp_path):

@@ -6,7 +6,8 @@ import pytest
 from scenes.spec import PRESET_DIR, SpecError, load_spec
 
 
-@pytest.mark.parametrize("name,low,high", [("smoke", 3, 3), ("tabletop", 9, 12), ("room", 30, 50)])
+@pytest.mark.parametrize("name,low,high", [("smoke", 3, 3), ("tabletop", 9, 12), ("room", 30, 50),
+                                           ("cluster", 10, 10)])
 def test_presets_parse_with_expected_object_counts(name, low, high):
     spec = load_spec(name)
     assert low <= len(spec.objects) <= high
