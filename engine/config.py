@@ -251,6 +251,9 @@ class MeshingConfig:
     is spurious. 'observed' (default): the box grown to cover every voxel of the object's cloud
     seen in `objects.cloud_min_frames` frames plus `objects.box_margin_frac`, since the box keeps
     only the cloud's large components and so can miss real parts (a table's legs)."""
+    close_cuts: bool = False
+    """Close a clipped mesh at the clip region's faces (a cap wherever the model is occupied
+    there) instead of leaving the cut open."""
     clip_margin_m: float = 0.0
     """Margin added on every side of the clip region ('box', 'observed'), metres: boxes can miss
     thin parts of an object that the model still completes (a mug's handle)."""

@@ -351,7 +351,8 @@ class Mapper:
             region = None if meshing.clip_region == "cube" else self._mesh_region(record)
             self._extractions[instance_id] = extract(self.objects_group, record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
-                                                     min_component_area_frac=meshing.min_component_area_frac)
+                                                     min_component_area_frac=meshing.min_component_area_frac,
+                                                     close_cuts=meshing.close_cuts)
         return {instance_id: extraction.mesh for instance_id, extraction in self._extractions.items()}
 
     def _mesh_region(self, record: ObjectRecord) -> np.ndarray:

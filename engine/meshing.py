@@ -79,7 +79,8 @@ def drop_small_components(mesh: trimesh.Trimesh, min_area_frac: float) -> tuple[
 
 
 def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_device: str = "cpu",
-            region: np.ndarray | None = None, min_component_area_frac: float = 0.0) -> Extraction:
+            region: np.ndarray | None = None, min_component_area_frac: float = 0.0,
+            close_cuts: bool = False) -> Extraction:
     """The 0.5-level set of one model's occupancy, in world coordinates, vertex-coloured.
 
     region: the part of the model's unit cube to mesh (lower xyz, upper xyz, cube coordinates;
@@ -87,6 +88,7 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     planes on or outside its faces (at most one lattice spacing beyond them). None: the whole
     cube, closed at its faces (the paper's extraction).
     min_component_area_frac: see `drop_small_components`.
+    close_cuts: close the surface at the region's faces too (caps where the model is occupied).
     """
     world_to_cube = group.models.transforms([slot])[0]
     side = lattice_side(world_to_cube, voxel_size_m, max_side)
@@ -101,7 +103,7 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     lattice_to_world = cube_to_world(world_to_cube) @ lattice_to_cube
     result = Extraction(None, float(occupancy.min()), float(occupancy.max()))
     # Unpadded, the surface stops at the lattice's faces: a cut at the box, not a cap.
-    vertices, faces = marching_cubes(occupancy, lattice_to_world, pad=not clipped, device=warp_device)
+    vertices, faces = marching_cubes(occupancy, lattice_to_world, pad=close_cuts or not clipped, device=warp_device)
     if len(faces) == 0:
         return result
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)

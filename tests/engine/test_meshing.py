@@ -93,3 +93,12 @@ def test_an_empty_mesh_says_why(value, words):
     extraction = extract(stub_group(lambda p: np.full(len(p), value, np.float32)), 0, VOXEL, region=box_region())
     assert extraction.mesh is None
     assert words in extraction.why_empty() and f"{value:.2f}" in extraction.why_empty()
+
+
+def test_closed_cuts_cap_the_clipped_mesh():
+    group = stub_group(object_with_spurious_parts)
+    closed = extract(group, 0, VOXEL, region=box_region(), close_cuts=True).mesh
+    opened = extract(group, 0, VOXEL, region=box_region()).mesh
+    assert closed.is_watertight and not opened.is_watertight
+    assert np.asarray(closed.vertices)[:, 1].min() > -0.01, "still clipped: the slab stays out"
+    assert closed.area > opened.area
