@@ -71,10 +71,23 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"priors": {"registration": {"icp_distances_voxels": []}}}, r"priors.registration.icp_distances_voxels"),
     ({"background": {"cloud_voxel_size_m": 0}}, r"background.cloud_voxel_size_m: must be positive"),
     ({"objects": {"cloud_min_component_frac": 2}}, r"objects.cloud_min_component_frac: must be in \[0, 1\]"),
+    ({"meshing": {"clip_region": "sphere"}}, r"meshing.clip_region: must be one of cube, box, observed"),
+    ({"meshing": {"min_component_area_frac": -0.1}}, r"meshing.min_component_area_frac: must be in \[0, 1\]"),
+    ({"meshing": {"clip_margin_m": -0.01}}, r"meshing.clip_margin_m: must be at least 0"),
 ])
 def test_new_sections_are_validated(overrides, message):
     with pytest.raises(ConfigError, match=message):
         load_config(overrides)
+
+
+def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
+    default, faithful = load_config(preset="fast"), load_config(preset="fast+paper-faithful")
+    assert (default.meshing.clip_region, default.meshing.min_component_area_frac) == ("observed", 0.01)
+    assert (faithful.meshing.clip_region, faithful.meshing.min_component_area_frac) == ("cube", 0.0)
+    # Everything else is the fast preset's.
+    assert dataclasses.replace(faithful, meshing=default.meshing) == default
+    with pytest.raises(ConfigError, match="unknown preset 'fats'"):
+        load_config(preset="fast+fats")
 
 
 def test_kernel_configs_are_built_from_the_config_classes():
