@@ -42,7 +42,7 @@ class Extraction:
             return f"no surface: occupancy below {OCCUPANCY_LEVEL} everywhere in its box (max {self.occupancy_max:.2f})"
         if self.occupancy_min > OCCUPANCY_LEVEL:
             return f"no surface: occupancy above {OCCUPANCY_LEVEL} everywhere in its box (min {self.occupancy_min:.2f})"
-        return "no surface left after dropping small components"
+        return "no surface in its box"
 
 
 def lattice_side(world_to_cube: np.ndarray, voxel_size_m: float, max_side: int) -> int:

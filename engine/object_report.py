@@ -9,7 +9,7 @@ An object can end without a mesh for one of these reasons (`status` in objects.j
   too_few_steps          a model was made, too late to train: fewer than
                          `meshing.report_min_training_steps` optimisation steps by the end
   no_surface             a model trained long enough, whose occupancy never crosses the level in
-                         its box (or only in pieces the small-component rule dropped)
+                         its box (the small-component rule never drops an object's largest piece)
 
 Objects with a mesh have status `mesh`.
 """
