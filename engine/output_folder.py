@@ -28,7 +28,7 @@ MARKER_VERSION = 1
 LOCK_FILE = ".lock"
 RUNNING, FINISHED = "running", "finished"
 RUN_OUTPUTS = ("checkpoint.npz", "scene.ply", "background.ply", "timings.json", "losses.jsonl", "config.json",
-               "priors.json", "scene.glb", "recording.rrd", MARKER)
+               "priors.json", "objects.json", "scene.glb", "recording.rrd", MARKER)
 """Files of a run (what a fresh run into an old run folder removes, besides the folders below)."""
 RUN_OUTPUT_FOLDERS = ("meshes", "eval", "plots")
 _IGNORED = (LOCK_FILE, "recording.partial.rrd")

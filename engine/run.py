@@ -17,6 +17,8 @@ Run folder (engine/output_folder.py: what may be written into, the lock, provena
   losses.jsonl           per frame: loss terms (depth, colour, mask, total) of every object
   checkpoint.npz         latest method state (methods that resume: ours), for --resume; every
                          checkpoint.every_n_frames frames and at the end (0: never)
+  objects.json           ours: every object seen or in the ground truth, whether it got a mesh and
+                         why not (engine/object_report.py; the CLI's summary lists those without)
   priors.json            with a library (priors.library): per object, retrieval/registration
                          attempts and the entry it was initialised from (method report)
   meshes_frame_<i>/      intermediate meshes when meshing.every_n_frames > 0 (methods with snapshots)
@@ -54,6 +56,8 @@ class RunResult:
     frames: int
     meshes: dict
     timings: dict
+    reports: dict = dataclasses.field(default_factory=dict)
+    """The method's extra outputs written to the run folder (file name -> JSON), e.g. objects.json."""
 
 
 def _write_mesh(path: Path, mesh: trimesh.Trimesh) -> None:
@@ -223,7 +227,8 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
     if not any(mesh is not None for mesh in meshes.values()):
         log(f"warning: no object meshes: no object was reconstructed from {total} frames of {sequence.path} "
             f"(check the depth scale, intrinsics and instance masks)")
-    for name, content in mapper.report().items():
+    reports = mapper.report()
+    for name, content in reports.items():
         write_json(out_dir / name, content)
     timings = {"per_frame": per_frame, "mean": _summary(per_frame), "final_meshing_ms": final_meshing_ms,
                "frames": total, "method": method, "backend": config.backend}
@@ -234,7 +239,7 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
     if recorder is not None:
         recorder.finish(out_dir)
     output_folder.write_marker(out_dir, output_folder.FINISHED, total, total, method)  # last: the run is complete
-    return RunResult(out_dir, total, meshes, timings)
+    return RunResult(out_dir, total, meshes, timings, reports)
 
 
 def _due(every: int, index: int, total: int) -> bool:
