@@ -19,22 +19,10 @@ import numpy as np
 
 from kernels.common.atomic_io import write_json
 from engine.backend import select
-from kernels.common.camera import Intrinsics
+from kernels.common.camera import Intrinsics, image_rays, look_at
 from engine.config import load_config, to_dict
 from engine.datasets import Frame, open_sequence
 from engine.mapper import Mapper
-
-
-def _look_at(eye, target):
-    forward = target - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, down, forward], axis=1)
-    pose[:3, 3] = eye
-    return pose
 
 
 def synthetic_frames(objects: int, frames: int, width: int, height: int, seed: int = 0):
@@ -54,15 +42,14 @@ def synthetic_frames(objects: int, frames: int, width: int, height: int, seed: i
     colours = rng.uniform(0.2, 0.9, (objects, 2, 3))
     fx = fy = 0.5 * height / np.tan(np.radians(30.0))
     intrinsics = Intrinsics(fx, fy, width / 2 - 0.5, height / 2 - 0.5, width, height)
-    u, v = np.meshgrid(np.arange(width), np.arange(height))
-    camera_rays = np.stack([(u - intrinsics.cx) / fx, (v - intrinsics.cy) / fy, np.ones_like(u, float)], -1)
+    pixel_rays = image_rays(intrinsics, height, width)
     extent = max(columns, rows) * spacing
     result = []
     for index in range(frames):
         angle = 0.6 * index / max(frames - 1, 1)
         eye = np.array([np.cos(angle) * 0.9 * extent, np.sin(angle) * 0.9 * extent, 0.7 * extent])
-        pose = _look_at(eye, np.zeros(3))
-        directions = camera_rays.reshape(-1, 3) @ pose[:3, :3].T
+        pose = look_at(eye, np.zeros(3))
+        directions = pixel_rays.reshape(-1, 3) @ pose[:3, :3].T
         depth = np.full(len(directions), np.inf)
         instance = np.zeros(len(directions), np.int32)
         hit_point = np.zeros_like(directions)
