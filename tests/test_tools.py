@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
+
 ROOT = Path(__file__).resolve().parents[1]
 TOOLS = {"generate_scene": "priormap-generate", "reconstruct": "priormap-reconstruct",
          "evaluate": "priormap-evaluate", "build_library": "priormap-build-library",

@@ -14,6 +14,8 @@ from kernels.common.atomic_io import write_json
 from kernels.common.camera import Intrinsics, look_at
 from test_evaluation_synthetic import SceneObject, render, write_sequence
 
+pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
+
 
 def test_values_are_aligned_on_each_growth_and_summarised():
     history = RunHistory(frames=12, created={1: 0, 2: 0}, growths=[(3, 1), (7, 1), (5, 2)],

@@ -21,6 +21,8 @@ from engine.library.views import RaycastRenderer, orbit_poses
 from engine.objects import cube_transform
 from kernels.common.camera import Intrinsics
 
+pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
+
 TINY_INTRINSICS = Intrinsics(60.0, 60.0, 31.5, 31.5, 64, 64)
 # The fast preset's raised learning rates: a few dozen steps then move the model visibly.
 FAST_LR = {"optim": {"grid_lr": 0.02, "mlp_lr": 0.002}}

@@ -9,6 +9,8 @@ from engine.config import load_config
 from engine.datasets import DatasetError, open_sequence
 from engine.run import reconstruct
 
+pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
+
 # Small but real: every setting not named here is the paper's. Background grid = object grid
 # so both share one compiled kernel set.
 SMALL = {

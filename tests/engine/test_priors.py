@@ -17,6 +17,8 @@ from engine.datasets import open_sequence
 from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, pose_error
 from engine.library.store import Library
 
+pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
+
 ROOT = Path(__file__).resolve().parents[2]
 FAST_LR = {"optim": {"grid_lr": 0.02, "mlp_lr": 0.002}}
 RUN_FRAMES = 40

@@ -13,6 +13,8 @@ from engine.objects import ObjectRecord
 from engine.viewer import ViewerError, object_boxes, open_run_recorder
 from engine.viewer.rerun_recorder import RerunRecorder, decimated_intrinsics
 
+pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
+
 FRAMES = 4
 
 

@@ -52,6 +52,7 @@ def deepest_penetration(meshes: dict[str, trimesh.Trimesh], supports: dict[str, 
     return worst, where
 
 
+@pytest.mark.slow  # renders every preset
 @pytest.mark.parametrize("preset", ["smoke", "tabletop", "room", "cluster"])
 def test_every_preset_renders_and_objects_do_not_interpenetrate(preset_scenes, preset):
     result = preset_scenes[preset]
