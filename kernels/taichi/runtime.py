@@ -40,6 +40,7 @@ def init(backend: str = "cpu") -> str:
         return backend
     arch = ti.x64 if backend == "cpu" else ti.cuda
     options = dict(offline_cache=True, default_fp=ti.f32, default_ip=ti.i32, log_level=ti.WARN)
+    options["advanced_optimization"] = advanced_optimization(backend)
     if os.environ.get("PRIORMAP_TAICHI_PROFILE") == "1":
         # Per-offloaded-task timings for `ti.profiler.print_kernel_profiler_info()` (CUDA and x64).
         options["kernel_profiler"] = True
@@ -52,6 +53,22 @@ def init(backend: str = "cpu") -> str:
         raise BackendUnavailable("--backend gpu asked for CUDA, but Taichi found no CUDA device")
     _initialised_backend = backend
     return backend
+
+
+def advanced_optimization(backend: str) -> bool:
+    """Whether Taichi runs its own IR optimisation passes before LLVM's.
+
+    Off on the CPU: LLVM's x64 pipeline gives kernels of the same speed without them (fused
+    training step, 10 objects x 2400 rays, 2-core CPU: 994 vs 1009 ms) while a cold compile of the
+    fused pass takes 17 s instead of 139 s. On by default on CUDA, where it is not yet measured.
+    $PRIORMAP_TAICHI_ADVANCED_OPTIMIZATION = 1 | 0 overrides either default.
+    """
+    override = os.environ.get("PRIORMAP_TAICHI_ADVANCED_OPTIMIZATION")
+    if override is None or override == "":
+        return backend == "gpu"
+    if override not in ("0", "1"):
+        raise ValueError(f"PRIORMAP_TAICHI_ADVANCED_OPTIMIZATION must be 0 or 1, got {override!r}")
+    return override == "1"
 
 
 def current_backend() -> str | None:
