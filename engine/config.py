@@ -263,6 +263,21 @@ class MeshingConfig:
     from the surface. Measured on the tabletop demo (docs/quality.md): 0.05 also drops real
     parts that come out detached (a chair's legs: seen completion 0.48 -> 1.74 cm), 0.01 only
     floaters (the table's seen accuracy 1.53 -> 1.24 cm, no completion lost)."""
+    carve_free_space: bool = True
+    """Before marching cubes, empty every lattice node that the object's keyframe depth saw
+    through (beyond the paper): a surface cannot stand where a camera saw past it. On the
+    tabletop demo seen accuracy 0.37 -> 0.28 cm, seen completion 0.28 -> 0.26 cm
+    (docs/quality.md, direction 1)."""
+    free_space_tolerance_m: float = 0.01
+    """A node counts as seen through only if it lies this far in front of the measured depth,
+    metres (depth noise, lattice spacing and pose error must stay under it; the demo: 0.005, 0.01,
+    0.02, 0.03 give seen accuracy 0.274, 0.278, 0.289, 0.293 cm). Raise it for noisy sensors."""
+    free_space_window_px: int = 1
+    """The measured depth compared with is the smallest valid one within this many pixels of the
+    node's pixel, so nodes at silhouettes are not emptied by the background behind them (0 on the
+    demo: seen accuracy 0.24 cm but seen completion 0.26 -> 0.28 cm: real surface cut at edges)."""
+    free_space_min_views: int = 1
+    """Keyframes that must have seen through a node before it is emptied."""
     report_min_training_steps: int = 40
     """An object that ends without a mesh after fewer optimisation steps than this is reported as
     created too late (objects.json, the run summary) rather than as a model with no surface; it
@@ -500,7 +515,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The paper's behaviour wherever this project goes beyond it (issue 13), so its numbers can be
     # reproduced: one entry per extension. Combine with another preset: "fast+paper-faithful".
     "paper-faithful": {
-        "meshing": {"clip_region": "cube", "min_component_area_frac": 0.0},
+        "meshing": {"clip_region": "cube", "min_component_area_frac": 0.0, "carve_free_space": False},
     },
 }
 
@@ -639,6 +654,13 @@ def validate(config: MapperConfig) -> None:
             raise ConfigError(f"{name}: must be 0 (never) or a positive number of frames, got {value}")
     if not config.meshing.clip_margin_m >= 0:
         raise ConfigError(f"meshing.clip_margin_m: must be at least 0, got {config.meshing.clip_margin_m}")
+    if not config.meshing.free_space_tolerance_m >= 0:
+        raise ConfigError(f"meshing.free_space_tolerance_m: must be at least 0, got "
+                          f"{config.meshing.free_space_tolerance_m}")
+    if config.meshing.free_space_window_px < 0:
+        raise ConfigError(f"meshing.free_space_window_px: must be at least 0, got {config.meshing.free_space_window_px}")
+    if config.meshing.free_space_min_views < 1:
+        raise ConfigError(f"meshing.free_space_min_views: must be at least 1, got {config.meshing.free_space_min_views}")
     if config.meshing.report_min_training_steps < 0:
         raise ConfigError(f"meshing.report_min_training_steps: must be at least 0, got "
                           f"{config.meshing.report_min_training_steps}")

@@ -19,7 +19,7 @@ import numpy as np
 from engine.config import MapperConfig
 from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
 from engine.library.store import LibraryError
-from engine.meshing import extract, extract_mesh
+from engine.meshing import FreeSpaceEvidence, extract, extract_mesh
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.object_report import OBJECTS_REPORT, Sighting, object_status, record_sightings
 from engine.objects import ObjectRecord, box_in_cube, cube_transform
@@ -351,13 +351,28 @@ class Mapper:
         the region meshing.clip_region names."""
         meshing = self.config.meshing
         self._extractions = {}
+        frames = self._stored_depth_and_poses() if meshing.carve_free_space else None
         for instance_id, record in sorted(self.records.items()):
             region = None if meshing.clip_region == "cube" else self._mesh_region(record)
+            free_space = None if frames is None else self._free_space_evidence(instance_id, *frames)
             self._extractions[instance_id] = extract(self.objects_group, record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
                                                      min_component_area_frac=meshing.min_component_area_frac,
-                                                     close_cuts=meshing.close_cuts)
+                                                     close_cuts=meshing.close_cuts, free_space=free_space)
         return {instance_id: extraction.mesh for instance_id, extraction in self._extractions.items()}
+
+    def _stored_depth_and_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Depth [slots, H, W] and T_wc [slots, 4, 4] of every frame slot, read from the device once."""
+        _, depth, _, pose = self.store.arrays()
+        return depth.to_numpy(), pose.to_numpy().astype(np.float64)
+
+    def _free_space_evidence(self, instance_id: int, depth: np.ndarray, pose: np.ndarray) -> FreeSpaceEvidence:
+        """The object's real keyframes (its buffer and the recent frames that show it; never views
+        synthesised from a library prior) as free-space evidence for its mesh."""
+        meshing = self.config.meshing
+        views = [(depth[slot], pose[slot]) for slot, _ in self.keyframes.candidates(instance_id)]
+        return FreeSpaceEvidence(views, self.intrinsics, meshing.free_space_tolerance_m,
+                                 meshing.free_space_window_px, meshing.free_space_min_views)
 
     def _mesh_region(self, record: ObjectRecord) -> np.ndarray:
         """The part of `record`'s unit cube its mesh may occupy (meshing.clip_region 'box' or
@@ -401,6 +416,7 @@ class Mapper:
                 row["faces"] = 0 if extraction.mesh is None else len(extraction.mesh.faces)
                 row["components_dropped"] = extraction.components_dropped
                 row["area_dropped_m2"] = extraction.area_dropped_m2
+                row["nodes_carved"] = extraction.nodes_carved
             rows.append({"instance_id": instance_id, "name": self.object_names.get(instance_id), **row})
         return {"frames": self.frames_seen, "objects": rows,
                 "without_mesh": [row["instance_id"] for row in rows if row["status"] != "mesh"]}

@@ -5,6 +5,10 @@ than the whole bounding cube the grids span. The region's lattice is the whole c
 to the nodes around the region, not padded there, so the surface ends open at the region's faces
 (no cap closes it), as a TSDF volume cropped to the box does, and is the whole-cube mesh inside.
 Small disconnected pieces are then dropped by `drop_small_components`' rule.
+
+With free-space evidence (`FreeSpaceEvidence`: the object's keyframes), lattice nodes that keyframe
+depth saw through are emptied before marching cubes: a surface cannot stand where a camera saw
+past it to something farther away (floaters, surfaces that bulge towards the camera).
 """
 import dataclasses
 
@@ -14,6 +18,7 @@ import trimesh
 from engine.objects import cube_to_world
 from kernels.host.marching_cubes import OCCUPANCY_LEVEL
 from kernels.warp.marching_cubes import marching_cubes
+from kernels.warp.reprojection import seen_through_counts
 
 MIN_LATTICE_SIDE = 8
 """Fewest lattice vertices along an axis (a sliver of a box still gets a few cells)."""
@@ -33,6 +38,8 @@ class Extraction:
     """Disconnected pieces removed by the small-component rule."""
     area_dropped_m2: float = 0.0
     """Their total area, m^2."""
+    nodes_carved: int = 0
+    """Lattice nodes emptied because keyframe depth saw through them (free-space evidence)."""
 
     def why_empty(self) -> str:
         """Why `mesh` is None, in words (empty string when there is a mesh)."""
@@ -43,6 +50,30 @@ class Extraction:
         if self.occupancy_min > OCCUPANCY_LEVEL:
             return f"no surface: occupancy above {OCCUPANCY_LEVEL} everywhere in its box (min {self.occupancy_min:.2f})"
         return "no surface in its box"
+
+
+@dataclasses.dataclass
+class FreeSpaceEvidence:
+    """Depth views that may empty lattice nodes: a node is free when at least `min_views` of them
+    saw through it (`kernels.warp.reprojection.seen_through_counts`)."""
+
+    views: list
+    """(depth [H, W] metres, T_wc 4x4) of the object's keyframes."""
+    intrinsics: object
+    """Camera intrinsics of the views (kernels.common.camera.Intrinsics)."""
+    tolerance_m: float
+    """A node must lie this far in front of the measured depth to count as seen through, metres."""
+    window_px: int
+    """The measured depth is the smallest valid one within this many pixels (silhouettes)."""
+    min_views: int
+    """Views that must have seen through a node before it is emptied."""
+
+    def free(self, points_world: np.ndarray, warp_device: str) -> np.ndarray:
+        if not self.views:
+            return np.zeros(len(points_world), bool)
+        counts = seen_through_counts(points_world, self.views, self.intrinsics, self.tolerance_m, self.window_px,
+                                     warp_device)
+        return counts >= self.min_views
 
 
 def lattice_side(world_to_cube: np.ndarray, voxel_size_m: float, max_side: int) -> int:
@@ -80,7 +111,7 @@ def drop_small_components(mesh: trimesh.Trimesh, min_area_frac: float) -> tuple[
 
 def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_device: str = "cpu",
             region: np.ndarray | None = None, min_component_area_frac: float = 0.0,
-            close_cuts: bool = False) -> Extraction:
+            close_cuts: bool = False, free_space: FreeSpaceEvidence | None = None) -> Extraction:
     """The 0.5-level set of one model's occupancy, in world coordinates, vertex-coloured.
 
     region: the part of the model's unit cube to mesh (lower xyz, upper xyz, cube coordinates;
@@ -89,6 +120,7 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     cube, closed at its faces (the paper's extraction).
     min_component_area_frac: see `drop_small_components`.
     close_cuts: close the surface at the region's faces too (caps where the model is occupied).
+    free_space: empty the lattice nodes its views saw through (None: the model's occupancy as is).
     """
     world_to_cube = group.models.transforms([slot])[0]
     side = lattice_side(world_to_cube, voxel_size_m, max_side)
@@ -102,6 +134,11 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     lattice_to_cube[:3, 3] = first / (side - 1)
     lattice_to_world = cube_to_world(world_to_cube) @ lattice_to_cube
     result = Extraction(None, float(occupancy.min()), float(occupancy.max()))
+    if free_space is not None:
+        nodes_world = grid @ cube_to_world(world_to_cube)[:3, :3].T + cube_to_world(world_to_cube)[:3, 3]
+        free = free_space.free(nodes_world, warp_device).reshape(occupancy.shape)
+        result.nodes_carved = int(np.count_nonzero(free & (occupancy > OCCUPANCY_LEVEL)))
+        occupancy = np.where(free, np.zeros((), occupancy.dtype), occupancy)
     # Unpadded, the surface stops at the lattice's faces: a cut at the box, not a cap.
     vertices, faces = marching_cubes(occupancy, lattice_to_world, pad=close_cuts or not clipped, device=warp_device)
     if len(faces) == 0:

@@ -23,6 +23,23 @@ from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_po
 from kernels.host.reprojection import DEPTH_TOLERANCE, MASK_WINDOW, ReprojectionResult, check_labels
 
 
+def _nearest_depth(depth, u, v, inside, window):
+    """Per point, the smallest valid (> 0) measured depth in the (2 * window + 1)^2 pixels around
+    (u, v), clipped to the image; inf where there is none. Also the in-image mask of each offset."""
+    height, width = depth.shape
+    nearest = np.full(len(u), np.inf)
+    offsets = []
+    for dv in range(-window, window + 1):
+        for du in range(-window, window + 1):
+            uu, vv = u + du, v + dv
+            ok = inside & (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
+            uu, vv = np.where(ok, uu, 0), np.where(ok, vv, 0)
+            measured = depth[vv, uu].astype(np.float64)
+            nearest = np.where(ok & (measured > 0), np.minimum(nearest, measured), nearest)
+            offsets.append((ok, uu, vv))
+    return nearest, offsets
+
+
 def point_flags(points, point_labels, labels, depth, T_wc, intrinsics, tolerance, window):
     """Per point (in_mask [P] bool, not_in_front [P] bool)."""
     depth = as_depth(depth)
@@ -30,19 +47,27 @@ def point_flags(points, point_labels, labels, depth, T_wc, intrinsics, tolerance
     points = as_points(points)
     point_labels = check_labels(point_labels, len(points))
     z, u, v, inside = project_to_pixels(points, as_intrinsics(intrinsics), as_pose(T_wc), depth.shape)
-    height, width = depth.shape
+    nearest_depth, offsets = _nearest_depth(depth, u, v, inside, window)
     in_mask = np.zeros(len(points), bool)
-    nearest_depth = np.full(len(points), np.inf)
-    for dv in range(-window, window + 1):
-        for du in range(-window, window + 1):
-            uu, vv = u + du, v + dv
-            ok = inside & (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-            uu, vv = np.where(ok, uu, 0), np.where(ok, vv, 0)
-            in_mask |= ok & (labels[vv, uu] == point_labels)
-            measured = depth[vv, uu].astype(np.float64)
-            nearest_depth = np.where(ok & (measured > 0), np.minimum(nearest_depth, measured), nearest_depth)
+    for ok, uu, vv in offsets:
+        in_mask |= ok & (labels[vv, uu] == point_labels)
     in_front = inside & np.isfinite(nearest_depth) & (z < nearest_depth - tolerance)
     return in_mask, ~in_front
+
+
+def seen_through_counts(points, views, intrinsics, tolerance, window) -> np.ndarray:
+    """Per world point [P, 3], in how many views (depth [H, W] in metres, T_wc) the camera saw
+    through it: the 'in front' rule of `point_flags` (inside the image, depth below the smallest
+    valid measured depth in the window minus `tolerance`). int32 [P]."""
+    points = as_points(points)
+    camera = as_intrinsics(intrinsics)
+    counts = np.zeros(len(points), np.int32)
+    for depth, T_wc in views:
+        depth = as_depth(depth)
+        z, u, v, inside = project_to_pixels(points, camera, as_pose(T_wc), depth.shape)
+        nearest_depth, _ = _nearest_depth(depth, u, v, inside, window)
+        counts += (inside & np.isfinite(nearest_depth) & (z < nearest_depth - tolerance)).astype(np.int32)
+    return counts
 
 
 def reprojection_check(points, mask, depth, T_wc, intrinsics, tolerance: float = DEPTH_TOLERANCE,

@@ -10,7 +10,31 @@ from kernels.warp.camera import intrinsics_argument, nearest_pixel, pose_argumen
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["reprojection_check", "reprojection_check_labels", "ReprojectionResult"]
+__all__ = ["reprojection_check", "reprojection_check_labels", "seen_through_counts", "ReprojectionResult"]
+
+
+@wp.func
+def nearest_depth_in_window(depth: wp.array2d(dtype=wp.float32), pixel: wp.vec2i, window: int) -> wp.float64:
+    """Smallest valid (> 0) measured depth in the (2 window + 1)^2 pixels around `pixel`, clipped
+    to the image; 1e30 where there is none."""
+    height = depth.shape[0]
+    width = depth.shape[1]
+    nearest = wp.float64(1.0e30)
+    for dv in range(-window, window + 1):
+        for du in range(-window, window + 1):
+            uu = pixel[0] + du
+            vv = pixel[1] + dv
+            if uu >= 0 and uu < width and vv >= 0 and vv < height:
+                measured = wp.float64(depth[vv, uu])
+                if measured > wp.float64(0.0) and measured < nearest:
+                    nearest = measured
+    return nearest
+
+
+@wp.func
+def seen_through(camera: wp.vec3d, nearest: wp.float64, tolerance: wp.float64) -> bool:
+    """The camera saw past the point: a valid depth lies beyond it by more than the tolerance."""
+    return nearest < wp.float64(1.0e30) and camera[2] < nearest - tolerance
 
 
 @wp.kernel
@@ -40,7 +64,6 @@ def count_agreement(
         return
     label = point_labels[i]
     hit = int(0)
-    nearest = wp.float64(1.0e30)
     for dv in range(-window, window + 1):
         for du in range(-window, window + 1):
             uu = pixel[0] + du
@@ -48,13 +71,30 @@ def count_agreement(
             if uu >= 0 and uu < width and vv >= 0 and vv < height:
                 if labels[vv, uu] == label:
                     hit = 1
-                measured = wp.float64(depth[vv, uu])
-                if measured > wp.float64(0.0) and measured < nearest:
-                    nearest = measured
     if hit != 0:
         wp.atomic_add(counts, group, 1, 1)
-    if not (nearest < wp.float64(1.0e30) and camera[2] < nearest - tolerance):
+    if not seen_through(camera, nearest_depth_in_window(depth, pixel, window), tolerance):
         wp.atomic_add(counts, group, 2, 1)
+
+
+@wp.kernel
+def count_seen_through(
+    points: wp.array(dtype=wp.vec3d),
+    depth: wp.array2d(dtype=wp.float32),
+    intrinsics: wp.vec4d,
+    rotation: wp.mat33d,
+    translation: wp.vec3d,
+    tolerance: wp.float64,
+    window: int,
+    counts: wp.array(dtype=wp.int32),
+):
+    """counts[i] += 1 where this view saw through point i (one thread per point, no atomics)."""
+    i = wp.tid()
+    camera = world_to_camera(points[i], rotation, translation)
+    pixel = nearest_pixel(camera, intrinsics, depth.shape[1], depth.shape[0])
+    if pixel[0] >= 0:
+        if seen_through(camera, nearest_depth_in_window(depth, pixel, window), tolerance):
+            counts[i] = counts[i] + 1
 
 
 def _check(points, point_labels, labels, depth, T_wc, intrinsics, tolerance, window, device):
@@ -100,3 +140,28 @@ def reprojection_check_labels(points, point_labels, instance, depth, T_wc, intri
                               device: str = "cpu") -> dict[int, ReprojectionResult]:
     """Several objects in one launch: point i is checked against the mask instance == point_labels[i]."""
     return _check(points, point_labels, instance, depth, T_wc, intrinsics, tolerance, window, device)
+
+
+def seen_through_counts(points, views, intrinsics, tolerance: float = DEPTH_TOLERANCE, window: int = MASK_WINDOW,
+                        device: str = "cpu") -> np.ndarray:
+    """Per world point [P, 3], in how many of `views` ((depth [H, W] metres, T_wc) pairs) the
+    camera saw through it (int32 [P]): free-space evidence against a surface there. The rule is
+    `kernels.reference.reprojection.seen_through_counts`'; one launch per view."""
+    if window < 0:
+        raise ValueError(f"window must be >= 0 pixels, got {window}")
+    points = as_points(points)
+    camera = intrinsics_argument(as_intrinsics(intrinsics))
+    counts = wp.zeros(len(points), dtype=wp.int32, device=device)
+    if len(points) == 0:
+        return counts.numpy()
+    device_points = wp.array(points, dtype=wp.vec3d, device=device)
+    for view, (depth, T_wc) in enumerate(views):
+        try:
+            depth = as_depth(depth)
+            rotation, translation = pose_arguments(as_pose(T_wc))
+        except ValueError as error:
+            raise ValueError(f"view {view}: {error}") from None
+        wp.launch(count_seen_through, dim=len(points), device=device,
+                  inputs=[device_points, wp.array(depth, dtype=wp.float32, device=device), camera, rotation,
+                          translation, float(tolerance), int(window), counts])
+    return counts.numpy()

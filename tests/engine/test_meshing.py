@@ -5,7 +5,7 @@ import types
 import numpy as np
 import pytest
 
-from engine.meshing import drop_small_components, extract, lattice_side
+from engine.meshing import FreeSpaceEvidence, drop_small_components, extract, lattice_side
 from engine.objects import box_in_cube, cube_to_world, cube_transform
 
 LOWER, UPPER = np.array([0.0, 0.0, 0.0]), np.array([0.2, 0.1, 0.1])
@@ -102,3 +102,46 @@ def test_closed_cuts_cap_the_clipped_mesh():
     assert closed.is_watertight and not opened.is_watertight
     assert np.asarray(closed.vertices)[:, 1].min() > -0.01, "still clipped: the slab stays out"
     assert closed.area > opened.area
+
+
+def sphere_view(wall_distance_m: float = 1.0):
+    """Depth (metres) of the analytic sphere in front of a wall, seen along world +y from 0.5 m,
+    with the camera-to-world pose: the measurement a model's floater must be consistent with."""
+    size, focal = 96, 120.0
+    camera_centre = CENTRE - [0.0, 0.5, 0.0]
+    rotation = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # x right, y down = -z, z = +y
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, camera_centre
+    v, u = np.mgrid[0:size, 0:size].astype(np.float64)
+    rays = np.stack([(u - (size - 1) / 2) / focal, (v - (size - 1) / 2) / focal, np.ones_like(u)], -1) @ rotation.T
+    offset = camera_centre - CENTRE
+    b, a = rays @ offset, np.sum(rays * rays, axis=-1)
+    disc = b * b - a * (offset @ offset - RADIUS ** 2)
+    t_hit = (-b - np.sqrt(np.maximum(disc, 0.0))) / a  # planar depth: the ray's z component is 1
+    depth = np.where(disc > 0, t_hit, wall_distance_m).astype(np.float32)
+    intrinsics = dict(fx=focal, fy=focal, cx=(size - 1) / 2, cy=(size - 1) / 2)
+    return depth, pose, intrinsics
+
+
+def test_free_space_evidence_empties_a_floater_and_keeps_the_observed_surface():
+    floater_centre = CENTRE + [0.06, -0.02, 0.0]  # beside the sphere, the wall behind it in the view
+    group = stub_group(lambda p: (sphere(p) | sphere(p, floater_centre, 0.01)).astype(np.float32))
+    depth, pose, intrinsics = sphere_view()
+    evidence = FreeSpaceEvidence([(depth, pose)], intrinsics, tolerance_m=0.02, window_px=1, min_views=1)
+    plain = extract(group, 0, VOXEL, region=box_region())
+    carved = extract(group, 0, VOXEL, region=box_region(), free_space=evidence)
+    near_floater = lambda mesh: np.linalg.norm(np.asarray(mesh.vertices) - floater_centre, axis=1).min()  # noqa: E731
+    assert near_floater(plain.mesh) < 0.011 and plain.nodes_carved == 0
+    assert near_floater(carved.mesh) > 0.02 and carved.nodes_carved > 0
+    # The sphere was seen, not seen through: its surface stays where it was, whole.
+    radii = np.linalg.norm(np.asarray(carved.mesh.vertices) - CENTRE, axis=1)
+    assert np.abs(radii - RADIUS).max() < VOXEL
+    sphere_alone = extract(stub_group(lambda p: sphere(p).astype(np.float32)), 0, VOXEL, region=box_region())
+    assert carved.mesh.area == pytest.approx(sphere_alone.mesh.area, rel=1e-9)
+    # Evidence is counted per view: asking for two views when there is one empties nothing.
+    strict = FreeSpaceEvidence([(depth, pose)], intrinsics, tolerance_m=0.02, window_px=1, min_views=2)
+    assert extract(group, 0, VOXEL, region=box_region(), free_space=strict).nodes_carved == 0
+    # Depth beyond the floater by less than the tolerance is no evidence (a wall 1.5 cm behind it).
+    wall_depth, _, _ = sphere_view(wall_distance_m=0.5 - 0.02 + 0.01 + 0.015)
+    close = FreeSpaceEvidence([(wall_depth, pose)], intrinsics, tolerance_m=0.02, window_px=1, min_views=1)
+    assert near_floater(extract(group, 0, VOXEL, region=box_region(), free_space=close).mesh) < 0.011

@@ -6,7 +6,8 @@ import pytest
 
 from kernels.reference.reprojection import reprojection_check as reference_check
 from kernels.reference.reprojection import reprojection_check_labels as reference_check_labels
-from kernels.warp.reprojection import reprojection_check, reprojection_check_labels
+from kernels.reference.reprojection import seen_through_counts as reference_seen_through
+from kernels.warp.reprojection import reprojection_check, reprojection_check_labels, seen_through_counts
 from kernels.warp.runtime import device
 from tests.kernels.warp_scene import backends, load_mesh, load_smoke
 
@@ -40,6 +41,33 @@ def test_matches_reference_on_random_data(backend, window):
                                      device(backend))
     assert ours == reference_check_labels(points, labels, instance, depth, pose, INTRINSICS, 0.03, window)
     assert sorted(ours) == [1, 2, 3]
+
+
+@pytest.mark.parametrize("backend", backends())
+@pytest.mark.parametrize("window", [0, 1])
+def test_seen_through_counts_match_reference(backend, window):
+    rng = np.random.default_rng(10 + window)
+    views, points = [], None
+    for _ in range(3):
+        depth, _, case_points, pose = random_case(rng)
+        views.append((depth, pose))
+        points = case_points if points is None else points
+    ours = seen_through_counts(points, views, INTRINSICS, 0.05, window, device(backend))
+    expected = reference_seen_through(points, views, INTRINSICS, 0.05, window)
+    np.testing.assert_array_equal(ours, expected)
+    assert set(np.unique(ours)) == {0, 1, 2, 3}  # every count occurs
+    # one view's count is the complement of that view's 'not in front' flag, per point
+    single = seen_through_counts(points, views[:1], INTRINSICS, 0.05, window, device(backend))
+    check = reprojection_check(points, np.ones_like(views[0][0], bool), views[0][0], views[0][1], INTRINSICS,
+                               0.05, window, device(backend))
+    assert single.sum() == round((1.0 - check.not_in_front) * len(points))
+
+
+def test_seen_through_counts_bad_view_is_named():
+    depth = np.ones((8, 8), np.float32)
+    with pytest.raises(ValueError, match="view 1"):
+        seen_through_counts(np.zeros((4, 3)), [(depth, np.eye(4)), (depth, np.eye(3))], INTRINSICS)
+    assert seen_through_counts(np.zeros((0, 3)), [(depth, np.eye(4))], INTRINSICS).shape == (0,)
 
 
 def test_empty_and_bad_input():
