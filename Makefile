@@ -10,6 +10,10 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
+# Test processes (pytest-xdist): compiles are single-threaded, so 2 on a 2-core machine pays.
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadgroup
+
 DEMO_PRESET ?= tabletop
 DEMO_FRAMES ?= 60
 DEMO_DATA   ?= data/$(DEMO_PRESET)
@@ -38,7 +42,7 @@ demo: setup
 	@echo "scene: $(DEMO_DATA)   reconstruction and evaluation: $(DEMO_RUN)"
 
 test: setup
-	$(PY) -m pytest -q --durations=15 tests
+	$(PYTEST) tests
 
 test-fast: setup
-	$(PY) -m pytest -q --durations=15 -m "not slow" tests
+	$(PYTEST) -m "not slow" tests

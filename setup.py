@@ -23,7 +23,8 @@ setup(
         "matplotlib>=3.8,<4",
     ],
     extras_require={
-        "test": ["pytest>=8,<10"],
+        # pytest-xdist: make test runs the suite on TEST_WORKERS processes (tests/conftest.py groups them)
+        "test": ["pytest>=8,<10", "pytest-xdist>=3.5,<4"],
         # rerun's SDK, viewer and .rrd reader (the API moves between minor versions: pinned to one)
         "viewer": ["rerun-sdk>=0.46,<0.47"],
         # Batch work on Ray (tools/run_batch.py, --workers/--ray-address); ray:// addresses need ray[client].

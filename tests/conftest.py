@@ -27,3 +27,27 @@ def smoke_scene(tmp_path_factory) -> Path:
         generate_scene("smoke", root, frames=SMOKE_FRAMES, seed=0, width=SMOKE_WIDTH, height=SMOKE_HEIGHT,
                        sequences=2, progress=False)
     return root
+
+
+_DTYPE_GROUPED_MODULES = {"test_taichi_backward.py": "f64", "test_taichi_forward.py": "f64",
+                          "test_taichi_render.py": "f64", "test_taichi_fit.py": "f32",
+                          "test_taichi_build.py": "f64"}
+"""Modules whose tests build the kernel sets of the paper's spec (neural_field_cases.SPEC), with
+the dtype of their tests that do not take one as a parameter."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under `pytest -n N --dist loadgroup` (make test), one worker runs every test of a group.
+
+    Compiling kernels is most of the suite's time and each worker compiles for itself, so tests
+    that share compiles must share a worker: the paper-spec kernel modules by dtype (the f32 and
+    the f64 sets each compile once), every other module as a whole (module fixtures run once).
+    """
+    for item in items:
+        module = item.path.name
+        group = str(item.path.relative_to(item.config.rootpath))
+        if module in _DTYPE_GROUPED_MODULES:
+            params = getattr(item, "callspec", None)
+            dtype = params.params.get("dtype") if params is not None else None
+            group = f"paper-spec-{dtype if dtype is not None else _DTYPE_GROUPED_MODULES[module]}"
+        item.add_marker(pytest.mark.xdist_group(group))

@@ -66,6 +66,7 @@ def _background_with_instance_ids(scene_dir, first_id: int) -> set[int]:
     return background
 
 
+@pytest.mark.xdist_group("paper-spec-f32")  # the mapper's object kernels: see tests/conftest.py
 def test_case05_the_mapper_honours_background_classes(smoke_scene, tmp_path):
     from engine.backend import select
     from engine.config import load_config
