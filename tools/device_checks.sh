@@ -66,7 +66,7 @@ kernels_bench() {  # kernels_bench NAME ARGS...: the kernel benchmark at paper s
   shift
   time_it "kernels $*" "$logs/kernels_$name.txt" 150 python tools/benchmark.py kernels --backend gpu --rays 9600 \
     --repeats 10 "$@"
-  grep -E "training pass|ms per step|ratio to floor" "$logs/kernels_$name.txt" | indent
+  grep -E "training pass|first step|ms per step|ratio to floor" "$logs/kernels_$name.txt" | indent
 }
 compile_kernels() {  # a tiny run that only compiles (and caches) one training pass
   timeout 400 python tools/benchmark.py kernels --backend gpu --objects 2 --rays 64 --repeats 1 "$@"
@@ -209,6 +209,8 @@ for what in "$@"; do
     note "compiled both passes: $((SECONDS - start)) s; tests still running: $(jobs -r | wc -l)"
     kernels_bench fused_50 --objects 50 --training fused
     kernels_bench staged_50 --objects 50 --training staged
+    # Taichi's own IR passes off (the CPU default): does CUDA keep its speed, and how fast is the compile?
+    PRIORMAP_TAICHI_ADVANCED_OPTIMIZATION=0 kernels_bench fused_50_no_advanced_opt --objects 50 --training fused
     wait
     for log in "$logs"/tests_*.txt; do
       [ -f "$log" ] && echo "$(basename "$log" .txt): $(grep -E "passed|failed|error" "$log" | tail -1)"
