@@ -44,12 +44,13 @@ def pixel_rays(manifest: dict) -> np.ndarray:
 
 @pytest.fixture(scope="session")
 def preset_scenes(tmp_path_factory):
-    """Every preset rendered tiny (64x48, 2 frames): name -> GeneratedScene."""
+    """Every preset rendered tiny (64x48, 2 frames), each on first use: name -> GeneratedScene."""
     from scenes.generator import generate_scene
-    from scenes.spec import PRESET_DIR
 
-    results = {}
-    for path in sorted(PRESET_DIR.glob("*.json")):
-        out = tmp_path_factory.mktemp(path.stem)
-        results[path.stem] = generate_scene(path.stem, out, frames=2, width=64, height=48, progress=False)
-    return results
+    class Scenes(dict):
+        def __missing__(self, name):
+            out = tmp_path_factory.mktemp(name)
+            self[name] = generate_scene(name, out, frames=2, width=64, height=48, progress=False)
+            return self[name]
+
+    return Scenes()

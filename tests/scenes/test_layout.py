@@ -52,8 +52,17 @@ def deepest_penetration(meshes: dict[str, trimesh.Trimesh], supports: dict[str, 
     return worst, where
 
 
+PRESETS = ("smoke", "tabletop", "room", "cluster")
+
+
+def test_the_render_test_covers_every_preset():
+    from scenes.spec import PRESET_DIR
+
+    assert sorted(PRESETS) == sorted(path.stem for path in PRESET_DIR.glob("*.json"))
+
+
 @pytest.mark.slow  # renders every preset
-@pytest.mark.parametrize("preset", ["smoke", "tabletop", "room", "cluster"])
+@pytest.mark.parametrize("preset", PRESETS)
 def test_every_preset_renders_and_objects_do_not_interpenetrate(preset_scenes, preset):
     result = preset_scenes[preset]
     sequence_dir = result.sequence_dirs[0]
