@@ -112,6 +112,16 @@ class OptimConfig:
     """Adam second-moment decay."""
     eps: float = 1e-8
     """Adam epsilon."""
+    budget: str = "uniform"
+    """How a frame's steps are shared among objects (engine.budget): 'uniform' (the paper: every
+    object takes steps_per_frame) or 'need' (the same total, steps_per_frame x the active objects,
+    handed out to new, in-view and still-converging objects first)."""
+    need_min_steps: int = 1
+    """'need': steps every active object takes per frame (at most steps_per_frame)."""
+    need_max_steps: int = 0
+    """'need': most steps one object takes per frame (0: twice steps_per_frame)."""
+    need_young_steps: int = 50
+    """'need': an object with fewer steps than this so far comes first."""
 
     def adamw(self):
         """These settings as the AdamW kernel's hyper-parameters (one weight decay for both groups)."""
@@ -524,6 +534,8 @@ BACKGROUND_MODELS = ("grid", "mlp")
 """Values of background.model."""
 CLIP_REGIONS = ("cube", "box", "observed")
 """Values of meshing.clip_region."""
+BUDGETS = ("uniform", "need")
+"""Values of optim.budget (engine.budget)."""
 
 
 class ConfigError(ValueError):
@@ -667,6 +679,14 @@ def validate(config: MapperConfig) -> None:
     if config.meshing.clip_region not in CLIP_REGIONS:
         raise ConfigError(f"meshing.clip_region: must be one of {', '.join(CLIP_REGIONS)}, got "
                           f"{config.meshing.clip_region!r}")
+    optim = config.optim
+    if optim.budget not in BUDGETS:
+        raise ConfigError(f"optim.budget: must be one of {', '.join(BUDGETS)}, got {optim.budget!r}")
+    if optim.need_min_steps < 1:
+        raise ConfigError(f"optim.need_min_steps: must be at least 1, got {optim.need_min_steps}")
+    if optim.need_max_steps != 0 and optim.need_max_steps < optim.steps_per_frame:
+        raise ConfigError(f"optim.need_max_steps: must be 0 (twice steps_per_frame) or at least steps_per_frame "
+                          f"({optim.steps_per_frame}), got {optim.need_max_steps}")
     priors = config.priors
     if priors.mode not in ("auto", "gt"):
         raise ConfigError(f"priors.mode: must be 'auto' or 'gt', got {priors.mode!r}")

@@ -19,6 +19,7 @@ import numpy as np
 from engine.config import MapperConfig
 from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
 from engine.library.store import LibraryError
+from engine.budget import step_plan
 from engine.meshing import FreeSpaceEvidence, extract, extract_mesh
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.object_report import OBJECTS_REPORT, Sighting, object_status, record_sightings
@@ -231,8 +232,12 @@ class Mapper:
         boxes2d = enlarged_boxes(instance, visible + background_ids, config.sampling)
         self.keyframes.add_frame(frame_index, slot, boxes2d)
         losses = {}
-        for step in range(config.optim.steps_per_frame):
-            losses = self._optimise(frame_index, step)
+        plan = step_plan(sorted(self.records.values(), key=lambda r: r.slot), frame_index, config.optim)
+        for step, records in enumerate(plan):
+            # An object's loss of the frame is that of its last step. Uniform steps end together,
+            # so only the last is read (reading waits for the device); by need, every step is.
+            read = config.optim.budget != "uniform" or step == len(plan) - 1
+            losses.update(self._optimise(frame_index, step, records, read))
             self.step_count += 1
         self._update_pauses(frame_index, visible, losses)
         sync()
@@ -254,18 +259,17 @@ class Mapper:
                              f"{self.config.objects.min_mask_pixels} (logged once per instance)")
         return lines
 
-    def _active_records(self) -> list[ObjectRecord]:
-        return [record for record in sorted(self.records.values(), key=lambda r: r.slot) if not record.paused]
-
-    def _optimise(self, frame_index: int, step: int) -> dict:
+    def _optimise(self, frame_index: int, step: int, records: list[ObjectRecord], read_losses: bool) -> dict:
+        """One step of `records` (engine.budget's plan) and, in the first steps_per_frame steps of
+        the frame, of the background; returns the step's losses by id if `read_losses`, else {}."""
         # Host->device traffic per step is the keyframe schedule only (passed to the sampler, one
         # transfer); the losses are read once, after every group's launches are queued, so the
         # host does not wait on the device inside the loop (engine.training).
         jobs = []
-        records = self._active_records()
         if records:
             jobs.append((self.objects_group, records))
-        if self.background_group is not None and self.background_record is not None:
+        if self.background_group is not None and self.background_record is not None and \
+                step < self.config.optim.steps_per_frame:
             jobs.append((self.background_group, [self.background_record]))
         sampling = self.config.sampling
         intrinsics = tuple(float(v) for v in (self.intrinsics.fx, self.intrinsics.fy, self.intrinsics.cx,
@@ -280,7 +284,7 @@ class Mapper:
             losses = group.step([record.slot for record in group_records], ids, self.kernel_loss, self.adamw, draw)
             for record in group_records:
                 record.trained_steps += 1
-            if step == self.config.optim.steps_per_frame - 1:
+            if read_losses:
                 pending.append(losses)
         return {instance_id: terms for losses in pending for instance_id, terms in losses.by_id().items()}
 

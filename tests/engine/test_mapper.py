@@ -288,7 +288,10 @@ def test_converged_out_of_view_objects_pause_and_resume(smoke_scene):
     for frame in range(1, 5):
         mapper._update_pauses(frame, visible=[], losses={1: (0, 0, 0, 1.0), 2: (0, 0, 0, float(frame))})
     assert steady.paused and not moving.paused
-    assert [r.instance_id for r in mapper._active_records()] == [2]
+    from engine.budget import step_plan
+
+    plan = step_plan(list(mapper.records.values()), 5, config.optim)
+    assert all([r.instance_id for r in step] == [2] for step in plan), "a paused object takes no step"
     mapper._update_pauses(5, visible=[1], losses={})
     assert not steady.paused, "an object seen again resumes"
 
@@ -345,3 +348,24 @@ def test_background_model_defaults():
     assert (spec.encoding, spec.frequencies, spec.geometry_hidden) == ("frequency", 6, (128, 128, 128, 128))
     grid = config.background.spec(config.model.spec(14))
     assert (grid.encoding, grid.grid_levels, grid.grid_base_resolution) == ("grid", 4, 32)
+
+
+def test_steps_by_need_keep_the_uniform_total_work(smoke_scene):
+    from engine.backend import select
+    from engine.mapper import Mapper
+
+    config = load_config(SMALL, optim=dict(SMALL["optim"], budget="need", need_young_steps=6))
+    sequence = open_sequence(smoke_scene / "seq0")
+    mapper = Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
+                    warp_device=select(config.backend).warp_device)
+    uneven = False
+    for i in range(6):
+        before = {r.instance_id: r.trained_steps for r in mapper.object_records()}
+        mapper.step(sequence[i])
+        taken = {r.instance_id: r.trained_steps - before.get(r.instance_id, 0) for r in mapper.object_records()}
+        if not taken:
+            continue  # no object yet
+        assert sum(taken.values()) == config.optim.steps_per_frame * len(taken), (i, taken)
+        assert min(taken.values()) >= 1 and max(taken.values()) <= 2 * config.optim.steps_per_frame
+        uneven |= len(set(taken.values())) > 1
+    assert uneven, "once the objects are past their first steps, need shares the steps unevenly"
