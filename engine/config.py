@@ -137,6 +137,10 @@ class ObjectConfig:
 
     min_mask_pixels: int = 100
     """A frame counts for an object only if its mask has at least this many pixels."""
+    min_growth_pixels: int = 0
+    """Once an object exists, a frame counts for it (grows its cloud and box, makes it visible to
+    the keyframe policy) with this many mask pixels (0: min_mask_pixels, the paper); partial,
+    occluded views of a small object then still grow it."""
     box_margin_frac: float = 0.1
     """A grown box covers the new points plus this fraction of its extent."""
     voxel_size_m: float = 0.01
@@ -169,7 +173,8 @@ class ObjectConfig:
     def cloud(self):
         """Settings of the objects' voxel clouds and boxes (kernels.warp.pointcloud)."""
         return ObjectCloudConfig(voxel_size=self.voxel_size_m, max_voxels=self.cloud_max_voxels,
-                                 min_mask_pixels=self.min_mask_pixels, edge_window=self.cloud_edge_window_px,
+                                 min_mask_pixels=self.min_mask_pixels, min_growth_pixels=self.min_growth_pixels,
+                                 edge_window=self.cloud_edge_window_px,
                                  edge_jump=self.cloud_edge_jump_m, min_frames=self.cloud_min_frames,
                                  min_neighbours=self.cloud_min_neighbours, box_margin=self.box_margin_frac,
                                  min_component_fraction=self.cloud_min_component_frac)
@@ -666,6 +671,9 @@ def validate(config: MapperConfig) -> None:
             raise ConfigError(f"{name}: must be 0 (never) or a positive number of frames, got {value}")
     if not config.meshing.clip_margin_m >= 0:
         raise ConfigError(f"meshing.clip_margin_m: must be at least 0, got {config.meshing.clip_margin_m}")
+    if config.objects.min_growth_pixels < 0:
+        raise ConfigError(f"objects.min_growth_pixels: must be 0 (min_mask_pixels) or a number of pixels, got "
+                          f"{config.objects.min_growth_pixels}")
     if not config.meshing.free_space_tolerance_m >= 0:
         raise ConfigError(f"meshing.free_space_tolerance_m: must be at least 0, got "
                           f"{config.meshing.free_space_tolerance_m}")

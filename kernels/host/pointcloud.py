@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kernels.common.instances import count_mask_pixels
 from kernels.host.boxes import BOX_MARGIN
 from kernels.common.inputs import as_pose
 
@@ -26,6 +27,9 @@ class ObjectCloudConfig:
     """Most voxels one object's cloud holds (memory per object is fixed by it)."""
     min_mask_pixels: int = 100
     """A frame counts for an object only if its mask has at least this many pixels (paper: 100)."""
+    min_growth_pixels: int = 0
+    """Once an object exists, a frame counts for it with this many mask pixels (0: min_mask_pixels,
+    the paper): partial, occluded views still grow its cloud and box."""
     edge_window: int = 2
     """Half-size of the window searched for nearer same-id pixels, pixels (0 = keep every pixel)."""
     edge_jump: float = 0.05
@@ -41,11 +45,17 @@ class ObjectCloudConfig:
     max_coarsenings: int = 16
     """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
 
+    def counted(self, instance, known) -> tuple[dict[int, int], np.ndarray]:
+        """`count_mask_pixels` of a frame under these thresholds; known: id -> whether it has a cloud."""
+        return count_mask_pixels(instance, self.min_mask_pixels, known, self.min_growth_pixels or None)
+
     def __post_init__(self):
         if not self.voxel_size > 0:
             raise ValueError(f"voxel_size must be positive metres, got {self.voxel_size}")
         if self.max_voxels < 8:
             raise ValueError(f"max_voxels must be >= 8, got {self.max_voxels}")
+        if self.min_growth_pixels < 0:
+            raise ValueError(f"min_growth_pixels must be >= 0, got {self.min_growth_pixels}")
         if self.min_mask_pixels < 1 or self.min_frames < 1 or not 0 <= self.min_neighbours <= 26:
             raise ValueError("min_mask_pixels, min_frames must be >= 1 and min_neighbours in [0, 26]")
         if not 0 <= self.min_component_fraction <= 1:

@@ -40,7 +40,6 @@ import numpy as np
 
 from kernels.common.camera import backproject_with_pixels
 from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_pose
-from kernels.common.instances import count_mask_pixels
 from kernels.host.boxes import grow_boxes
 from kernels.host.pointcloud import (NEIGHBOUR_OFFSETS, GrowthReport, ObjectBoxes, ObjectCloudConfig, VoxelCloud,
                                      accepted_voxels, check_object_frame, sort_cloud)
@@ -124,7 +123,7 @@ class ReferenceObjectClouds:
         instance = as_label_image(instance, depth.shape, "instance")
         camera = as_intrinsics(intrinsics)
         pose = as_pose(T_wc)
-        pixel_counts, counted = count_mask_pixels(instance, self.config.min_mask_pixels)
+        pixel_counts, counted = self.config.counted(instance, lambda i: int(i) in self._slot_of_id)
         for instance_id in counted:
             if int(instance_id) not in self._slot_of_id:
                 self._slot_of_id[int(instance_id)] = len(self._objects)

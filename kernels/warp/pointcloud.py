@@ -19,7 +19,7 @@ import numpy as np
 import warp as wp
 
 from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_pose
-from kernels.common.instances import MAX_INSTANCE_ID, count_mask_pixels
+from kernels.common.instances import MAX_INSTANCE_ID
 from kernels.host.boxes import grow_boxes
 from kernels.host.pointcloud import (
     NEIGHBOUR_OFFSETS,
@@ -562,7 +562,7 @@ class ObjectClouds:
         pose = as_pose(T_wc)
         # The host needs the ids present to assign slots before the insertion launch, and the image
         # is on the host already: counting here costs ~1 ms and saves a device round trip.
-        pixel_counts, counted = count_mask_pixels(instance, self.config.min_mask_pixels)
+        pixel_counts, counted = self.config.counted(instance, lambda i: self._slot_of_id_host[i] >= 0)
         new_ids = [int(i) for i in counted if self._slot_of_id_host[i] < 0]
         for instance_id in new_ids:
             self._add_object(instance_id)

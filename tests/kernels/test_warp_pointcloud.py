@@ -65,6 +65,7 @@ def assert_same_report(ours, expected):
 @pytest.mark.parametrize("config", [
     ObjectCloudConfig(voxel_size=0.02, max_voxels=64, min_mask_pixels=100),
     ObjectCloudConfig(voxel_size=0.005, max_voxels=4096, min_mask_pixels=50, min_frames=1, min_neighbours=3),
+    ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=300, min_growth_pixels=60),
 ])
 def test_matches_reference_on_random_frames(backend, config):
     rng = np.random.default_rng(1)
@@ -153,6 +154,22 @@ def test_frame_counts_only_with_enough_mask_pixels():
     np.testing.assert_array_equal(report.new_boxes, [5])
     report = clouds.integrate(*plane_frame(100), INTRINSICS, np.eye(4))
     assert len(report.grew) == 0  # same points again: inside the box, no growth
+
+
+def test_an_existing_object_grows_on_views_below_the_creation_threshold():
+    config = ObjectCloudConfig(min_mask_pixels=100, min_growth_pixels=30, min_frames=1)
+    clouds, strict = ObjectClouds(config, device("cpu")), ObjectClouds(ObjectCloudConfig(min_mask_pixels=100,
+                                                                                          min_frames=1), device("cpu"))
+    for each in (clouds, strict):
+        assert len(each.integrate(*plane_frame(40), INTRINSICS, np.eye(4)).counted) == 0  # creation needs 100
+        np.testing.assert_array_equal(each.integrate(*plane_frame(100), INTRINSICS, np.eye(4)).counted, [5])
+    shifted = np.eye(4)
+    shifted[0, 3] = 0.5  # the same 40 pixels seen from elsewhere: new points beyond the box
+    report = clouds.integrate(*plane_frame(40), INTRINSICS, shifted)
+    np.testing.assert_array_equal(report.counted, [5])
+    np.testing.assert_array_equal(report.grew, [5])
+    assert len(strict.integrate(*plane_frame(40), INTRINSICS, shifted).counted) == 0
+    assert clouds.boxes().upper[0, 0] > strict.boxes().upper[0, 0] + 0.05
 
 
 @pytest.mark.parametrize("bad, message", [
