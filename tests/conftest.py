@@ -20,13 +20,22 @@ def smoke_scene(tmp_path_factory) -> Path:
     Returns the scene folder; its sequences are `<scene>/seq0` and a second trajectory of the
     same arrangement, `<scene>/seq1` (object priors are reused on it).
     """
+    from engine.file_lock import exclusive
     from scenes.generator import generate_scene
 
-    root = tmp_path_factory.getbasetemp() / "smoke_scene"
-    if not (root / "seq1" / "scene.json").exists():
-        generate_scene("smoke", root, frames=SMOKE_FRAMES, seed=0, width=SMOKE_WIDTH, height=SMOKE_HEIGHT,
-                       sequences=2, progress=False)
+    root = shared_temp(tmp_path_factory) / "smoke_scene"
+    with exclusive(root.parent / "smoke_scene.lock", wait_s=900, what="the tests' shared smoke scene"):
+        if not (root / "seq1" / "scene.json").exists():
+            generate_scene("smoke", root, frames=SMOKE_FRAMES, seed=0, width=SMOKE_WIDTH, height=SMOKE_HEIGHT,
+                           sequences=2, progress=False)
     return root
+
+
+def shared_temp(tmp_path_factory) -> Path:
+    """A temporary folder of this test run that every xdist worker sees (the session's own without
+    xdist), for read-only inputs generated once per run."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
 _DTYPE_GROUPED_MODULES = {"test_taichi_backward.py": "f64", "test_taichi_forward.py": "f64",
