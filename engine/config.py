@@ -35,11 +35,28 @@ class ModelConfig:
     """Hidden widths of the occupancy MLP."""
     color_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of the colour MLP."""
+    larger_base_resolutions: tuple[int, ...] = (32, 48)
+    """Size classes (beyond the paper, which has one grid size for every object): the base
+    resolutions of the classes above `grid_base_resolution`, ascending. A class differs from the
+    smallest only in N0 (32 -> 32, 48, 72 vertices per side; 48 -> 48, 72, 108), so every class has
+    the same MLPs and an object changing class keeps them. An object takes the smallest class whose
+    finest cell over its bounding cube is at most `finest_cell_m` (the largest class if none is),
+    and moves up, never down, when its box grows past its class (engine/size_classes.py).
+    Empty: one class, the paper. docs/quality.md (Resolution by size) gives the measurement."""
+    finest_cell_m: float = 0.01
+    """Target side of the finest grid cell of an object, metres: chooses its size class (see
+    `larger_base_resolutions`; no effect with one class)."""
 
-    def spec(self, samples_per_ray: int) -> ModelSpec:
-        return ModelSpec(grid_levels=self.grid_levels, grid_base_resolution=self.grid_base_resolution,
+    def spec(self, samples_per_ray: int, size_class: int = 0) -> ModelSpec:
+        """The ModelSpec of size class `size_class` (0: the smallest, N0 = grid_base_resolution)."""
+        base = (self.grid_base_resolution, *self.larger_base_resolutions)[size_class]
+        return ModelSpec(grid_levels=self.grid_levels, grid_base_resolution=base,
                          grid_scale=self.grid_scale, geometry_hidden=tuple(self.geometry_hidden),
                          color_hidden=tuple(self.color_hidden), samples_per_ray=samples_per_ray)
+
+    def class_specs(self, samples_per_ray: int) -> tuple[ModelSpec, ...]:
+        """The ModelSpec of every size class, smallest first."""
+        return tuple(self.spec(samples_per_ray, c) for c in range(1 + len(self.larger_base_resolutions)))
 
 
 @dataclasses.dataclass
@@ -501,6 +518,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # reproduced: one entry per extension. Combine with another preset: "fast+paper-faithful".
     "paper-faithful": {
         "meshing": {"clip_region": "cube", "min_component_area_frac": 0.0},
+        "model": {"larger_base_resolutions": []},
     },
 }
 
@@ -630,6 +648,12 @@ def validate(config: MapperConfig) -> None:
             positive.update({f"background.{field}[{i}]": width for i, width in enumerate(widths)})
     else:
         positive["background.grid_levels"] = background.grid_levels
+    model = config.model
+    positive["model.finest_cell_m"] = model.finest_cell_m
+    bases = (model.grid_base_resolution, *model.larger_base_resolutions)
+    if any(later <= earlier for earlier, later in zip(bases, bases[1:])):
+        raise ConfigError(f"model.larger_base_resolutions: must be ascending and above model.grid_base_resolution "
+                          f"({model.grid_base_resolution}), got {list(model.larger_base_resolutions)}")
     for name, value in positive.items():
         if value <= 0:
             raise ConfigError(f"{name}: must be positive, got {value}")

@@ -8,7 +8,10 @@ Per frame (paper §3.1 and supplementary):
   3. the frame is stored once on the device and registered as a keyframe for the objects whose
      turn it is (vMAP policy);
   4. `steps_per_frame` optimisation steps of all objects at once: one sampler launch, one
-     training launch and one AdamW launch per model kind, whatever the number of objects.
+     training launch and one AdamW launch per model group, whatever the number of objects.
+Objects are grouped by size class (engine/size_classes.py: grids of more vertices for larger boxes,
+one group per class in use); an object whose box grows past its class moves to the next one, its
+grids resampled into the larger layout, its MLPs and their optimiser state kept.
 The background (instance 0) is a second model (a larger grid, or vMAP's positional-encoding MLP:
 `background.model`) with its own keyframe rate and ray budget, trained by the same kernels.
 """
@@ -24,16 +27,22 @@ from engine.methods.base import Capabilities, MethodError, StepReport, register_
 from engine.object_report import OBJECTS_REPORT, Sighting, object_status, record_sightings
 from engine.objects import ObjectRecord, box_in_cube, cube_transform
 from engine.preprocess import background_by_class, clean_frame
-from engine.priors import ObjectPriors, load_entries
+from engine.priors import ObjectPriors, load_entries, size_class_of_entry
+from engine.size_classes import class_state_key, size_class_for
 from engine.training import ModelGroup, RayDraw, sync
-from kernels.taichi.resample import resample_grids
+from kernels.taichi.resample import resample_grids, transfer_objects
 from kernels.warp.pointcloud import ObjectClouds
 
 BACKGROUND_ID = 0
 INITIAL_OBJECT_CAPACITY = 8
-"""Object model rows allocated up front (grown on demand)."""
-FRESH_VERTEX_SALT, PRIOR_RESAMPLE_SALT = 1, 2
-"""Salts of `Mapper._frame_seed`: new grid vertices of a grown box, of a prior resampled into its box."""
+"""Object model rows allocated up front in the smallest size class (grown on demand)."""
+INITIAL_LARGE_CLASS_CAPACITY = 2
+"""Rows allocated up front in a larger size class (few objects are large, and a row is big)."""
+FRESH_VERTEX_SALT, PRIOR_RESAMPLE_SALT, CLASS_CHANGE_SALT = 1, 2, 3
+"""Salts of `Mapper._frame_seed`: new grid vertices of a grown box, of a prior resampled into its box,
+of an object moved to a larger size class."""
+SIZE_CLASS_SALT = 100
+"""Salt of the initial models of size class c > 0: SIZE_CLASS_SALT + c (class 0 keeps salt 0)."""
 
 
 class Mapper:
@@ -54,9 +63,10 @@ class Mapper:
         self.height, self.width = height, width
         self.background_classes = frozenset(int(c) for c in background_classes)
         sampling = config.sampling
-        spec = config.model.spec(sampling.samples_per_ray)
-        self.objects_group = ModelGroup(spec, config.dtype, sampling.rays_per_object,
-                                        capacity=INITIAL_OBJECT_CAPACITY)
+        self.class_specs = config.model.class_specs(sampling.samples_per_ray)
+        spec = self.class_specs[0]
+        self.object_groups: dict[int, ModelGroup] = {}
+        """Size class -> its models (created on first use)."""
         self.background_group = None
         if config.background.enabled:
             # A larger grid model, or vMAP's positional-encoding MLP (background.model).
@@ -81,7 +91,8 @@ class Mapper:
         self._extractions: dict = {}
         self.priors = None
         if config.priors.library or library_entries is not None:
-            entries = library_entries if library_entries is not None else load_entries(config.priors.library, spec)
+            entries = library_entries if library_entries is not None else \
+                load_entries(config.priors.library, self.class_specs)
             self.priors = ObjectPriors(config.priors, entries, intrinsics, class_names, ground_truth, warp_device)
             self.keyframes.synthetic_fraction = config.priors.synthesis_fraction if \
                 config.priors.keyframe_synthesis else 0.0
@@ -91,20 +102,79 @@ class Mapper:
         """Seed of the random draws made at one frame (initial models, fresh grid vertices)."""
         return int(np.random.SeedSequence([self.config.seed, frame_index, salt]).generate_state(1)[0])
 
-    def _grow(self, group: ModelGroup, records: list, boxes: list, frame_index: int) -> None:
-        """Move `records` to new (lower, upper) boxes and resample their grids, in one batch."""
+    def class_group(self, size_class: int) -> ModelGroup:
+        """The models of size class `size_class` (created on first use: unused classes cost nothing)."""
+        if size_class not in self.object_groups:
+            capacity = INITIAL_OBJECT_CAPACITY if size_class == 0 else INITIAL_LARGE_CLASS_CAPACITY
+            self.object_groups[size_class] = ModelGroup(self.class_specs[size_class], self.config.dtype,
+                                                        self.config.sampling.rays_per_object, capacity=capacity)
+        return self.object_groups[size_class]
+
+    def group_of(self, record: ObjectRecord) -> ModelGroup:
+        """The model group holding `record`'s parameters (row `record.slot`)."""
+        if record is self.background_record:
+            return self.background_group
+        return self.class_group(record.size_class)
+
+    def _free_slot(self, size_class: int) -> int:
+        """The lowest row of size class `size_class` no object holds, its capacity grown to hold it."""
+        taken = {record.slot for record in self.records.values() if record.size_class == size_class}
+        slot = next(row for row in range(len(taken) + 1) if row not in taken)
+        models = self.class_group(size_class).models
+        if slot >= models.capacity:
+            models.grow(slot + 1)
+        return slot
+
+    def _size_class(self, lower, upper, current: int = 0) -> int:
+        return size_class_for(self.class_specs, lower, upper, self.config.model.finest_cell_m, current)
+
+    def _grow(self, records: list, boxes: list, frame_index: int) -> None:
+        """Move `records` to new (lower, upper) boxes and resample their grids, batched per size
+        class; an object whose new box is past its class moves up (`_change_class`)."""
+        staying: dict[int, list] = {}
+        moving: dict[tuple[int, int], list] = {}
         for record, (lower, upper) in zip(records, boxes):
             record.lower = np.asarray(lower, np.float64)
             record.upper = np.asarray(upper, np.float64)
             record.growths += 1
-        if records:
-            resample_grids(group.models, [record.slot for record in records],
-                           np.stack([record.world_to_cube() for record in records]),
-                           seed=self._frame_seed(frame_index, salt=FRESH_VERTEX_SALT),
+            if record is self.background_record:
+                staying.setdefault(-1, []).append(record)
+                continue
+            target = record.size_class
+            if not self.config.objects.reinitialise_on_growth:
+                target = self._size_class(record.lower, record.upper, record.size_class)
+            if target == record.size_class:
+                staying.setdefault(record.size_class, []).append(record)
+            else:
+                moving.setdefault((record.size_class, target), []).append(record)
+        seed = self._frame_seed(frame_index, salt=FRESH_VERTEX_SALT)
+        for size_class, group_records in staying.items():
+            group = self.background_group if size_class < 0 else self.class_group(size_class)
+            resample_grids(group.models, [record.slot for record in group_records],
+                           np.stack([record.world_to_cube() for record in group_records]), seed=seed,
                            reinitialise=self.config.objects.reinitialise_on_growth)
+        for (_, target), group_records in moving.items():
+            self._change_class(group_records, target, frame_index)
 
-    def _update_boxes(self, clouds: ObjectClouds, ids, group: ModelGroup, frame_index: int, background: bool):
-        """Create objects that got their first box and resample those whose box grew (batched)."""
+    def _change_class(self, records: list, target: int, frame_index: int) -> None:
+        """Move `records` (one size class) to size class `target` in one batch: grids resampled from
+        their current transforms into `record.world_to_cube()` at the target's resolutions, MLPs and
+        their AdamW moments carried, grid moments restarted (engine/size_classes.py says why)."""
+        source = self.class_group(records[0].size_class).models
+        old_slots = [record.slot for record in records]
+        new_slots = []
+        for record in records:
+            # Allocated one by one, so each record's new row is taken before the next is chosen;
+            # its old row is freed for later objects of its old class.
+            new_slots.append(self._free_slot(target))
+            record.size_class, record.slot = target, new_slots[-1]
+        transfer_objects(source, old_slots, self.class_group(target).models, new_slots,
+                         np.stack([record.world_to_cube() for record in records]),
+                         seed=self._frame_seed(frame_index, salt=CLASS_CHANGE_SALT))
+
+    def _update_boxes(self, clouds: ObjectClouds, ids, frame_index: int, background: bool):
+        """Create objects that got their first box and resample those whose box grew (batched per
+        model group)."""
         created, grown, grown_boxes = [], [], []
         if len(ids) == 0:
             return [], []
@@ -123,21 +193,25 @@ class Mapper:
                     grown.append(existing)
                     grown_boxes.append((lower, upper))
                 continue
-            slot = 0 if background else len(self.records)
-            record = ObjectRecord(instance_id=instance_id, slot=slot, created_frame=frame_index, lower=lower,
+            record = ObjectRecord(instance_id=instance_id, slot=0, created_frame=frame_index, lower=lower,
                                   upper=upper)
             if background:
                 self.background_record = record
             else:
+                record.size_class = self._size_class(lower, upper)
+                record.slot = self._free_slot(record.size_class)
                 self.records[instance_id] = record
             created.append(record)
-        if created:
-            slots = [record.slot for record in created]
-            if max(slots) >= group.models.capacity:
-                group.models.grow(max(slots) + 1)
-            group.models.initialise(slots, seed=self._frame_seed(frame_index))
-            group.models.set_transforms(slots, np.stack([record.world_to_cube() for record in created]))
-        self._grow(group, grown, grown_boxes, frame_index)
+        by_group: dict[int, list] = {}
+        for record in created:
+            by_group.setdefault(-1 if background else record.size_class, []).append(record)
+        for size_class, group_records in by_group.items():
+            group = self.background_group if size_class < 0 else self.class_group(size_class)
+            slots = [record.slot for record in group_records]
+            salt = 0 if size_class <= 0 else SIZE_CLASS_SALT + size_class
+            group.models.initialise(slots, seed=self._frame_seed(frame_index, salt=salt))
+            group.models.set_transforms(slots, np.stack([record.world_to_cube() for record in group_records]))
+        self._grow(grown, grown_boxes, frame_index)
         return [record.instance_id for record in created], [record.instance_id for record in grown]
 
     # ------------------------------------------------------------------ library priors
@@ -156,8 +230,18 @@ class Mapper:
         return matches
 
     def _adopt_prior(self, record: ObjectRecord, entry, T_world_entry: np.ndarray, frame_index: int) -> None:
-        """Initialise `record` from a library entry placed at T_world_entry (module engine.priors)."""
-        group, models, priors = self.objects_group, self.objects_group.models, self.config.priors
+        """Initialise `record` from a library entry placed at T_world_entry (module engine.priors).
+
+        The entry's model goes into the size class of its own layout (the object takes a fresh
+        row there if that is another class), then moves up if the object's box needs a larger class."""
+        entry_class = size_class_of_entry(entry, self.class_specs)
+        if entry_class != record.size_class:
+            # The entry overwrites all of the object's model: a fresh row of the entry's class, no
+            # transfer (slot -1 while the row is chosen, so the old class's row is not counted).
+            record.size_class, record.slot = entry_class, -1
+            record.slot = self._free_slot(entry_class)
+        group, priors = self.group_of(record), self.config.priors
+        models = group.models
         T_entry_world = np.linalg.inv(T_world_entry)
         record.rotation, record.translation = T_entry_world[:3, :3].copy(), T_entry_world[:3, 3].copy()
         self.clouds.set_object_frame(record.instance_id, record.rotation, record.translation)
@@ -181,6 +265,9 @@ class Mapper:
             resample_grids(models, [record.slot], target[None],
                            seed=self._frame_seed(frame_index, salt=PRIOR_RESAMPLE_SALT), reinitialise=False)
         models.set_frozen(record.slot, grids=priors.freeze_grids, mlps=priors.freeze_mlps)
+        target_class = self._size_class(record.lower, record.upper, record.size_class)
+        if target_class != record.size_class:
+            self._change_class([record], target_class, frame_index)
         record.loss_history = []
         record.paused = False
 
@@ -199,15 +286,15 @@ class Mapper:
         start = time.perf_counter()
         report = self.clouds.integrate(depth, instance, self.intrinsics, frame.T_wc)
         record_sightings(self.sightings, frame_index, report.pixel_counts, config.objects.min_mask_pixels)
-        created, grew = self._update_boxes(self.clouds, report.grew, self.objects_group, frame_index, False)
+        created, grew = self._update_boxes(self.clouds, report.grew, frame_index, False)
         skipped = {int(i): int(n) for i, n in report.pixel_counts.items()
                    if n < config.objects.min_mask_pixels and int(i) not in self.records}
         background_ids = []
         if self.background_group is not None:
             background_mask = ((instance == BACKGROUND_ID) & (depth > 0)).astype(np.int32)
             background_report = self.background_clouds.integrate(depth, background_mask, self.intrinsics, frame.T_wc)
-            bg_created, bg_grew = self._update_boxes(self.background_clouds, background_report.grew,
-                                                     self.background_group, frame_index, True)
+            bg_created, bg_grew = self._update_boxes(self.background_clouds, background_report.grew, frame_index,
+                                                     True)
             created += bg_created
             grew += bg_grew
             if self.background_record is not None and background_mask.any():
@@ -262,9 +349,11 @@ class Mapper:
         # transfer); the losses are read once, after every group's launches are queued, so the
         # host does not wait on the device inside the loop (engine.training).
         jobs = []
-        records = self._active_records()
-        if records:
-            jobs.append((self.objects_group, records))
+        by_class: dict[int, list] = {}
+        for record in self._active_records():
+            by_class.setdefault(record.size_class, []).append(record)
+        for size_class in sorted(by_class):
+            jobs.append((self.class_group(size_class), by_class[size_class]))
         if self.background_group is not None and self.background_record is not None:
             jobs.append((self.background_group, [self.background_record]))
         sampling = self.config.sampling
@@ -309,8 +398,11 @@ class Mapper:
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> tuple[dict, dict]:
         """(arrays, JSON header) holding everything needed to continue the run bit for bit."""
-        arrays = {"objects": self.objects_group.models.state_dict(), "store": self.store.state_dict(),
-                  "clouds": self.clouds.state_dict(), "background_clouds": self.background_clouds.state_dict()}
+        arrays = {"store": self.store.state_dict(), "clouds": self.clouds.state_dict(),
+                  "background_clouds": self.background_clouds.state_dict()}
+        self.class_group(0)  # "objects" is always there (the one class of the paper's layout)
+        for size_class, group in self.object_groups.items():
+            arrays[class_state_key(size_class)] = group.models.state_dict()
         if self.background_group is not None:
             arrays["background"] = self.background_group.models.state_dict()
         header = {
@@ -326,7 +418,9 @@ class Mapper:
         return arrays, header
 
     def load_state_dict(self, arrays: dict, header: dict) -> None:
-        self.objects_group.models.load_state_dict(arrays["objects"])
+        for size_class in range(len(self.class_specs)):
+            if class_state_key(size_class) in arrays:
+                self.class_group(size_class).models.load_state_dict(arrays[class_state_key(size_class)])
         if self.background_group is not None:
             self.background_group.models.load_state_dict(arrays["background"])
         self.store.load_state_dict(arrays["store"])
@@ -353,7 +447,7 @@ class Mapper:
         self._extractions = {}
         for instance_id, record in sorted(self.records.items()):
             region = None if meshing.clip_region == "cube" else self._mesh_region(record)
-            self._extractions[instance_id] = extract(self.objects_group, record.slot, meshing.voxel_size_m,
+            self._extractions[instance_id] = extract(self.group_of(record), record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
                                                      min_component_area_frac=meshing.min_component_area_frac,
                                                      close_cuts=meshing.close_cuts)

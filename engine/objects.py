@@ -10,7 +10,7 @@ class ObjectRecord:
 
     instance_id: int
     slot: int
-    """Row of the object's parameters in the batched model arrays."""
+    """Row of the object's parameters in the batched model arrays of its size class."""
     created_frame: int
     lower: np.ndarray
     """Box minimum in the object frame, metres."""
@@ -33,6 +33,8 @@ class ObjectRecord:
     """Box minimum of that entry, object frame: the box never shrinks inside the prior's extent."""
     prior_upper: np.ndarray | None = None
     """Box maximum of that entry, object frame."""
+    size_class: int = 0
+    """Size class of the object's grids (engine.size_classes; 0 = the smallest grids)."""
 
     def world_to_cube(self) -> np.ndarray:
         return cube_transform(self.lower, self.upper, self.rotation, self.translation)

@@ -32,6 +32,7 @@ from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObser
 from engine.library.model_views import render_model
 from engine.library.store import Library, LibraryError
 from engine.objects import box_in_cube
+from kernels.spec import ModelSpec
 
 
 @dataclasses.dataclass
@@ -51,14 +52,15 @@ class PriorStatus:
         return next((a for a in self.attempts if a.success), None)
 
 
-def load_entries(library_path: str, spec) -> list:
-    """Entries of the library whose model layout fits `spec`; corrupt or incompatible ones are
-    skipped with a warning naming them."""
+def load_entries(library_path: str, specs) -> list:
+    """Entries of the library whose model layout fits one of `specs` (a ModelSpec, or the mapper's
+    size classes); corrupt or incompatible ones are skipped with a warning naming them."""
+    specs = (specs,) if isinstance(specs, ModelSpec) else tuple(specs)
     library = Library(library_path, create=False)
     entries = []
     for entry in library.load_all():
         try:
-            entry.model.check_compatible(spec, f"library entry {entry.name!r}")
+            size_class_of_entry(entry, specs)
         except LibraryError as error:
             warnings.warn(f"{library_path}: {error}; entry skipped")
             continue
@@ -66,6 +68,22 @@ def load_entries(library_path: str, spec) -> list:
     if not entries:
         warnings.warn(f"{library_path}: no usable library entry; every object starts from scratch")
     return entries
+
+
+def size_class_of_entry(entry, specs: tuple) -> int:
+    """The size class whose layout the entry's model has, or a LibraryError naming the mismatch
+    (an entry of another layout is not resampled into a class: it is skipped)."""
+    errors = []
+    for size_class, spec in enumerate(specs):
+        try:
+            entry.model.check_compatible(spec, f"library entry {entry.name!r}")
+            return size_class
+        except LibraryError as error:
+            errors.append(error)
+    if len(specs) == 1:
+        raise errors[0]
+    raise LibraryError(f"{errors[0]}, nor those of the larger size classes "
+                       f"({', '.join(str(list(spec.resolutions)) for spec in specs[1:])})")
 
 
 class ObjectPriors:

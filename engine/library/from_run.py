@@ -31,6 +31,7 @@ from engine.library.registration import voxel_size_for
 from engine.library.store import ModelParameters, Provenance
 from engine.library.views import RenderedView
 from engine.objects import ObjectRecord, box_in_cube, cube_transform
+from engine.size_classes import class_state_key
 from engine.training import ModelGroup
 
 UNKNOWN_CATEGORY = "unknown"
@@ -75,6 +76,8 @@ class RunObject:
     """T_wc of the object's keyframes (and recent frames showing it), world frame."""
     keyframe_slots: list[int]
     """Frame-store slots of those keyframes (same order)."""
+    size_class: int = 0
+    """Size class whose models hold row `slot` (engine.size_classes)."""
 
 
 def _read_json(path: Path) -> dict:
@@ -122,7 +125,7 @@ def run_objects(header: dict, store: dict) -> list[RunObject]:
         T_object_world = np.eye(4)
         T_object_world[:3, :3], T_object_world[:3, 3] = record.rotation, record.translation
         objects.append(RunObject(record.instance_id, record.slot, record.lower, record.upper, T_object_world,
-                                 [poses[s] for s in unique], unique))
+                                 [poses[s] for s in unique], unique, record.size_class))
     return objects
 
 
@@ -182,14 +185,16 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     except checkpoints.CheckpointError as error:
         raise RunLibraryError(str(error)) from None
     select(config.backend, warp=False)
-    spec = mapper.model.spec(mapper.sampling.samples_per_ray)
-    group = ModelGroup(spec, mapper.dtype, mapper.sampling.rays_per_object, capacity=1)
-    models, kernels = group.models, group.kernels
-    try:
-        models.load_state_dict(arrays["objects"])
-    except (KeyError, ValueError) as error:
-        raise RunLibraryError(f"{run_dir / 'checkpoint.npz'}: object models do not match config.json ({error})") \
-            from None
+    groups = {}
+    for size_class, spec in enumerate(mapper.model.class_specs(mapper.sampling.samples_per_ray)):
+        if class_state_key(size_class) not in arrays:
+            continue
+        groups[size_class] = ModelGroup(spec, mapper.dtype, mapper.sampling.rays_per_object, capacity=1)
+        try:
+            groups[size_class].models.load_state_dict(arrays[class_state_key(size_class)])
+        except (KeyError, ValueError) as error:
+            raise RunLibraryError(f"{run_dir / 'checkpoint.npz'}: object models of size class {size_class} do not "
+                                  f"match config.json ({error})") from None
     store = arrays["store"]
     intrinsics, categories = _dataset_info(resolved, tuple(np.asarray(store["rgb"]).shape[1:3]), run_dir)
     if config.render_scale != 1.0:
@@ -198,6 +203,11 @@ def entries_from_run(run_dir: str | os.PathLike, config: RunEntryConfig = RunEnt
     prefix = name_prefix or run_dir.resolve().name
     entries = []
     for obj in run_objects(header, store):
+        if obj.size_class not in groups:
+            raise RunLibraryError(f"{run_dir / 'checkpoint.npz'}: no models of size class {obj.size_class}, which "
+                                  f"holds object {obj.instance_id}")
+        group = groups[obj.size_class]
+        models, kernels, spec = group.models, group.kernels, group.spec
         if not obj.keyframe_poses:
             warnings.warn(f"{run_dir}: object {obj.instance_id} has no keyframe in the checkpoint; skipped")
             if on_object is not None:

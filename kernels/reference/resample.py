@@ -19,6 +19,13 @@ by the growth (with purely random values the new shell decodes to ~0.5 occupancy
 rendered depth of a trained mug jumped by 5 cm). With `reinitialise` every vertex is purely
 fresh (the "reinitialise grids" ablation). AdamW moments of the grids are resampled with the same
 weights (zero outside), or zeroed when `carry_moments` is off or the grid is reinitialised.
+
+Across layouts (an object moving to another size class, `engine.size_classes`): the new grid may
+have other resolutions than the old one, with the same number of levels. Vertex i of level l of
+the new grid (N'_l per side) then lies at cube position i / (N'_l - 1), so in the old level's
+index units u = (N_l - 1) / (N'_l - 1) M i + (N_l - 1) t, and everything else above holds with
+the inside test and the interpolation on the old level (N_l) and the fresh values drawn for the
+new layout's vertices. With equal layouts the factor is exactly 1.
 """
 from __future__ import annotations
 
@@ -61,12 +68,15 @@ def encode_grid(grid: np.ndarray, spec: ModelSpec, points_cube: np.ndarray) -> n
 
 
 def resample_level(level_values: np.ndarray, n: int, linear: np.ndarray, offset: np.ndarray,
-                   fresh: np.ndarray | None):
-    """(new level values, inside mask) for one level.
+                   fresh: np.ndarray | None, new_n: int | None = None):
+    """(new level values, inside mask) for one level of `n` vertices per side resampled onto a
+    level of `new_n` (default n) vertices per side.
 
-    Outside vertices: the clamped old value plus `fresh` [n^3]; with `fresh` None (moments) zero.
+    Outside vertices: the clamped old value plus `fresh` [new_n^3]; with `fresh` None (moments) zero.
     """
-    u = level_vertex_indices(n) @ np.asarray(linear).T + (n - 1) * np.asarray(offset)
+    new_n = n if new_n is None else int(new_n)
+    scale = (n - 1) / (new_n - 1)
+    u = scale * (level_vertex_indices(new_n) @ np.asarray(linear).T) + (n - 1) * np.asarray(offset)
     tol = INSIDE_TOLERANCE_CELLS
     inside = np.all((u >= -tol) & (u <= n - 1 + tol), axis=1)
     values = interpolate_level_at_indices(level_values, n, u)
@@ -78,26 +88,33 @@ def resample_level(level_values: np.ndarray, n: int, linear: np.ndarray, offset:
 
 
 def resample_object(values: dict, spec: ModelSpec, old_world_to_cube: np.ndarray, new_world_to_cube: np.ndarray,
-                    fresh: np.ndarray, reinitialise: bool = False, carry_moments: bool = True) -> dict:
-    """New grid channels of one object.
+                    fresh: np.ndarray, reinitialise: bool = False, carry_moments: bool = True,
+                    new_spec: ModelSpec | None = None) -> dict:
+    """New grid channels of one object, laid out with `new_spec` (default `spec`, the old layout).
 
-    values: GRID_CHANNELS and MOMENT_CHANNELS -> [G] arrays; fresh: [2, G] (shape, colour) from
-    `fresh_grid_values`. Returns the same keys, float64.
+    values: GRID_CHANNELS and MOMENT_CHANNELS -> [G] arrays of layout `spec`; fresh: [2, G'] (shape,
+    colour) from `fresh_grid_values(new_spec, ...)`. Returns the same keys, float64 [G'].
     """
+    new_spec = spec if new_spec is None else new_spec
+    if len(new_spec.resolutions) != len(spec.resolutions):
+        raise ValueError(f"resample_object: the layouts must have as many levels, got {spec.resolutions} "
+                         f"and {new_spec.resolutions}")
     linear, offset = relative_transform(old_world_to_cube, new_world_to_cube)
     out = {}
     for channel in GRID_CHANNELS + MOMENT_CHANNELS:
         is_grid = channel in GRID_CHANNELS
         fresh_row = fresh[GRID_CHANNELS.index(channel)] if is_grid else None
         if not is_grid and (reinitialise or not carry_moments):
-            out[channel] = np.zeros(spec.grid_size)
+            out[channel] = np.zeros(new_spec.grid_size)
             continue
         if reinitialise:
             out[channel] = np.array(fresh_row, np.float64)
             continue
         levels = []
-        for n, start in zip(spec.resolutions, spec.level_offsets):
-            level_fresh = None if fresh_row is None else fresh_row[start:start + n**3]
-            levels.append(resample_level(values[channel][start:start + n**3], n, linear, offset, level_fresh)[0])
+        for n, start, new_n, new_start in zip(spec.resolutions, spec.level_offsets, new_spec.resolutions,
+                                              new_spec.level_offsets):
+            level_fresh = None if fresh_row is None else fresh_row[new_start:new_start + new_n**3]
+            levels.append(resample_level(values[channel][start:start + n**3], n, linear, offset, level_fresh,
+                                         new_n)[0])
         out[channel] = np.concatenate(levels)
     return out

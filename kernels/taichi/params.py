@@ -365,6 +365,25 @@ class ObjectModels:
             return
         self.set_object(dst_slot, self.get_object(src_slot))
 
+    def take_mlps(self, source: "ObjectModels", source_slots, slots) -> None:
+        """Copy the MLPs, their AdamW moments, the step counters and frozen flags of rows
+        `source_slots` of `source` (a container of another grid layout, equal MLP widths and float
+        type: another size class) into rows `slots`; grids and transforms are left alone."""
+        slots = self.check_slots(slots, "take_mlps")
+        source_slots = source.check_slots(source_slots, "take_mlps (source)")
+        if len(slots) != len(source_slots):
+            raise ValueError(f"take_mlps: {len(source_slots)} source slots for {len(slots)} slots")
+        if source.dtype != self.dtype or (source.spec.geometry_widths, source.spec.color_widths) != \
+                (self.spec.geometry_widths, self.spec.color_widths):
+            raise ValueError(f"take_mlps: MLP widths {source.spec.geometry_widths}, {source.spec.color_widths} "
+                             f"({source.dtype}) do not match {self.spec.geometry_widths}, "
+                             f"{self.spec.color_widths} ({self.dtype})")
+        for group in ("mlp_geometry", "mlp_color"):
+            for name in (group, *_moment_names(group)):
+                self.write_rows(name, slots, source.read_rows(name, source_slots))
+        for name in ("steps", "frozen"):
+            self._write_small(name, slots, source.array(name).to_numpy()[source_slots])
+
     def numpy_params(self, slot: int) -> dict[str, np.ndarray]:
         """float64 copies for the numpy references: the four groups ([n] each) and world_to_cube [3,4]."""
         values = self.get_object(slot)

@@ -84,8 +84,10 @@ def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
     default, faithful = load_config(preset="fast"), load_config(preset="fast+paper-faithful")
     assert (default.meshing.clip_region, default.meshing.min_component_area_frac) == ("observed", 0.01)
     assert (faithful.meshing.clip_region, faithful.meshing.min_component_area_frac) == ("cube", 0.0)
+    assert (default.model.larger_base_resolutions, faithful.model.larger_base_resolutions) == ((32, 48), ())
     # Everything else is the fast preset's.
-    assert dataclasses.replace(faithful, meshing=default.meshing) == default
+    assert dataclasses.replace(faithful, meshing=default.meshing,
+                               model=dataclasses.replace(faithful.model, larger_base_resolutions=(32, 48))) == default
     with pytest.raises(ConfigError, match="unknown preset 'fats'"):
         load_config(preset="fast+fats")
 

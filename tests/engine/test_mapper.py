@@ -197,7 +197,7 @@ def _trained_mapper(smoke_scene, frames=12, **overrides):
 def _render_depth(mapper, record, frame):
     from kernels.taichi.field import render_image
 
-    group = mapper.objects_group
+    group = mapper.group_of(record)
     models = group.models
     K = frame.intrinsics
     _, depth, mask = render_image(group.kernels, models.grid_shape, models.grid_color, models.mlp_geometry,
@@ -221,8 +221,7 @@ def test_box_growth_resamples_grids_and_keeps_the_rendered_depth(smoke_scene, re
     error_before = np.median(np.abs(depth_before[on_object] - frame.depth[on_object]))
     assert error_before < 0.01, "the trained mug renders at its measured depth"
     extent = record.upper - record.lower
-    mapper._grow(mapper.objects_group, [record], [(record.lower - 0.3 * extent, record.upper + 0.3 * extent)],
-                 frame_index=len(reports))
+    mapper._grow([record], [(record.lower - 0.3 * extent, record.upper + 0.3 * extent)], frame_index=len(reports))
     depth_after, mask_after = _render_depth(mapper, record, frame)
     error_after = np.median(np.abs(depth_after[on_object] - frame.depth[on_object]))
     silhouette_kept = np.mean(mask_after[on_object] > 0.5)

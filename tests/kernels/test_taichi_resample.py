@@ -243,3 +243,103 @@ def test_fresh_values_are_a_uniform_hash_of_seed_slot_grid_and_vertex():
     assert fresh_seed(5) == 5 and fresh_seed((7 << 32) | 5) == 2
     with pytest.raises(ValueError, match="non-negative"):
         fresh_grid_values(SPEC, -1, 0)
+
+
+# Size classes (engine/size_classes.py): layouts of as many levels, other resolutions. Small ones
+# keep the compiles short: 4, 6, 9 -> 8, 12, 18 vertices per side.
+SMALL_CLASS, LARGE_CLASS = ModelSpec(grid_base_resolution=4), ModelSpec(grid_base_resolution=8)
+
+
+def random_class_models(spec, dtype, capacity, seed) -> ObjectModels:
+    models = ObjectModels(spec, dtype, capacity=capacity)
+    models.initialise(np.arange(capacity), seed=seed)
+    rng = np.random.default_rng(seed)
+    for name in (*CHANNELS, "adam_m_mlp_geometry", "adam_v_mlp_color"):
+        models.write_rows(name, np.arange(capacity), rng.uniform(0.1, 1.0, (capacity, models.group_sizes[
+            name.removeprefix("adam_m_").removeprefix("adam_v_")])))
+    return models
+
+
+@pytest.mark.parametrize("dtype, tolerance", [(ti.f64, 1e-12), (ti.f32, 1e-5)])
+@pytest.mark.parametrize("carry_moments", [True, False])
+def test_resampling_into_another_layout_matches_reference(dtype, tolerance, carry_moments):
+    """Rows of a small-grid container resampled into other rows of a larger-grid one, boxes rotated,
+    scaled and grown (outside vertices: fresh values of the destination layout and row)."""
+    source = random_class_models(SMALL_CLASS, dtype, 3, seed=11)
+    dest = random_class_models(LARGE_CLASS, dtype, 4, seed=12)
+    old = np.stack([box_transform([0, 0, 0], [1, 1, 1]),
+                    box_transform([0.2, 0.1, 0.0], [0.9, 0.6, 0.4], rotation_about([0, 0, 1], 0.4)),
+                    box_transform([-1, -1, -1], [1, 1, 1], rotation_about([1, 1, 0], 1.1))])
+    new = np.stack([box_transform([0, 0, 0], [1, 1, 1]),
+                    box_transform([0.1, 0.0, -0.1], [1.0, 0.7, 0.5], rotation_about([0, 0, 1], 0.4)),
+                    box_transform([-1.5, -1, -0.8], [1.2, 1.3, 1.1], rotation_about([0, 1, 1], -0.5))])
+    source.set_transforms(np.arange(3), old)
+    before = {slot: source.get_object(slot) for slot in range(3)}
+    untouched = dest.get_object(1)
+    source_slots, dest_slots = [2, 0, 1], [3, 0, 2]
+    resample_grids(dest, dest_slots, new[source_slots], seed=9, carry_moments=carry_moments, source=source,
+                   source_slots=source_slots)
+    for source_slot, dest_slot in zip(source_slots, dest_slots):
+        reference = resample_object(before[source_slot], SMALL_CLASS, old[source_slot], new[source_slot],
+                                    fresh_grid_values(LARGE_CLASS, 9, dest_slot), carry_moments=carry_moments,
+                                    new_spec=LARGE_CLASS)
+        after = dest.get_object(dest_slot)
+        for name in CHANNELS:
+            scale = max(np.abs(reference[name]).max(), 1.0)
+            assert np.abs(after[name] - reference[name]).max() <= tolerance * scale, (dest_slot, name)
+        np.testing.assert_allclose(after["world_to_cube"], new[source_slot], rtol=1e-7 if dtype == ti.f32 else 0)
+    for name, value in dest.get_object(1).items():
+        np.testing.assert_array_equal(value, untouched[name])
+    for slot in range(3):
+        for name, value in source.get_object(slot).items():
+            np.testing.assert_array_equal(value, before[slot][name])
+
+
+def test_reference_across_layouts_keeps_an_affine_field_and_samples_the_old_grid():
+    """Same box, finer layout: an affine field (exact for trilinear grids) is reproduced at every
+    new vertex; and each new vertex holds the old grid's trilinear value at its cube position."""
+    rng = np.random.default_rng(5)
+    box = box_transform([0.1, -0.2, 0.3], [0.6, 0.3, 0.8])
+    slope, intercept = rng.normal(size=(3, 3)), rng.normal(size=3)
+    grid = np.concatenate([level_vertex_indices(n) / (n - 1) @ slope[level] + intercept[level]
+                           for level, n in enumerate(SMALL_CLASS.resolutions)])
+    random_grid = rng.normal(size=SMALL_CLASS.grid_size)
+    values = {name: grid if name == "grid_shape" else random_grid for name in CHANNELS}
+    out = resample_object(values, SMALL_CLASS, box, box, np.zeros((2, LARGE_CLASS.grid_size)),
+                          new_spec=LARGE_CLASS)
+    for level, (n, start, m, old_start) in enumerate(zip(LARGE_CLASS.resolutions, LARGE_CLASS.level_offsets,
+                                                         SMALL_CLASS.resolutions, SMALL_CLASS.level_offsets)):
+        cube = level_vertex_indices(n) / (n - 1)
+        np.testing.assert_allclose(out["grid_shape"][start:start + n**3], cube @ slope[level] + intercept[level],
+                                   atol=1e-12)
+        np.testing.assert_allclose(out["grid_color"][start:start + n**3],
+                                   trilinear_sample_level(random_grid[old_start:old_start + m**3], m, cube),
+                                   atol=1e-12)
+    with pytest.raises(ValueError, match="as many levels"):
+        resample_object(values, SMALL_CLASS, box, box, np.zeros((2, 1)), new_spec=ModelSpec(grid_levels=2))
+
+
+def test_transfer_objects_carries_mlps_and_their_moments_and_restarts_grid_moments():
+    from kernels.taichi.resample import transfer_objects
+
+    source = random_class_models(SMALL_CLASS, ti.f64, 2, seed=3)
+    dest = random_class_models(LARGE_CLASS, ti.f64, 3, seed=4)
+    box = box_transform([0, 0, 0], [1, 1, 1])
+    grown = box_transform([-0.1, 0, 0], [1.2, 1, 1])
+    source.set_transforms([0, 1], np.stack([box, box]))
+    source.set_frozen(1, grids=False, mlps=True)
+    source._write_small("steps", np.array([1]), 17)
+    before = source.get_object(1)
+    transfer_objects(source, [1], dest, [2], grown[None], seed=6)
+    after = dest.get_object(2)
+    for name in ("mlp_geometry", "mlp_color", "adam_m_mlp_geometry", "adam_v_mlp_geometry", "adam_m_mlp_color",
+                 "adam_v_mlp_color", "step", "frozen"):
+        np.testing.assert_array_equal(after[name], before[name], err_msg=name)
+    reference = resample_object(before, SMALL_CLASS, box, grown, fresh_grid_values(LARGE_CLASS, 6, 2),
+                                carry_moments=False, new_spec=LARGE_CLASS)
+    for name in GRID_CHANNELS:
+        np.testing.assert_allclose(after[name], reference[name], atol=1e-12)
+    for name in MOMENT_CHANNELS:
+        assert not after[name].any()
+    with pytest.raises(ValueError, match="MLP widths"):
+        ObjectModels(ModelSpec(grid_base_resolution=4, geometry_hidden=(32,)), ti.f64, 1).take_mlps(source, [0], [0])
