@@ -172,6 +172,54 @@ def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, 
     assert facts(out) == facts(interrupted)
 
 
+# Finest cells of 5 mm: the mug (13.7 cm) starts in the smallest class, the bowl (18 cm) in the
+# middle one and the table in the largest; the mug is grown into the middle class at frame 6.
+CLASS_CHANGE = dict(SMALL, model={"finest_cell_m": 0.005})
+
+
+def test_resume_across_a_size_class_change(smoke_scene, tmp_path, monkeypatch):
+    from engine import checkpoint
+    from engine import mapper as mapper_module
+
+    original_step = mapper_module.Mapper.step
+    kill_at = None
+
+    def step(self, frame):
+        if self.frames_seen == kill_at:
+            raise KeyboardInterrupt("simulated kill")
+        if self.frames_seen == 6:
+            mug = self.records[2]
+            extent = mug.upper - mug.lower
+            self._grow([mug], [(mug.lower - 0.5 * extent, mug.upper + 0.5 * extent)], self.frames_seen)
+        return original_step(self, frame)
+
+    monkeypatch.setattr(mapper_module.Mapper, "step", step)
+    frames = 16
+    reconstruct(smoke_scene / "seq0", tmp_path / "whole", config=load_config(CLASS_CHANGE), frames=frames,
+                progress=False)
+    kill_at = 11
+    with pytest.raises(KeyboardInterrupt):
+        reconstruct(smoke_scene / "seq0", tmp_path / "resumed", config=load_config(CLASS_CHANGE), frames=frames,
+                    progress=False)
+    kill_at = None
+    _, header = checkpoint.load(tmp_path / "resumed" / "checkpoint.npz")
+    assert header["mapper"]["frames_seen"] == 10
+    reconstruct(smoke_scene / "seq0", tmp_path / "resumed", config=load_config(CLASS_CHANGE), frames=frames,
+                resume=True, progress=False)
+    want, want_header = checkpoint.load(tmp_path / "whole" / "checkpoint.npz")
+    got, got_header = checkpoint.load(tmp_path / "resumed" / "checkpoint.npz")
+    classes = {row["instance_id"]: (row["size_class"], row["slot"]) for row in want_header["mapper"]["records"]}
+    assert classes == {1: (2, 0), 2: (1, 1), 3: (1, 0)}, classes   # the mug moved up, into a free row
+    assert classes == {row["instance_id"]: (row["size_class"], row["slot"]) for row in got_header["mapper"]["records"]}
+    assert {"objects", "objects_class1", "objects_class2"} <= set(got)
+    for key in ("objects", "objects_class1", "objects_class2"):
+        np.testing.assert_array_equal(want[key]["steps"], got[key]["steps"])
+        for group in ("grid_shape", "mlp_geometry", "grid_color", "mlp_color"):
+            # The bound of test_resumed_run_matches_uninterrupted_run (float atomics).
+            difference = np.abs(want[key][group].astype(np.float64) - got[key][group])
+            assert difference.mean() < 2e-3, (key, group, difference.max(), difference.mean())
+
+
 def test_resume_refuses_a_different_config(full_run, smoke_scene):
     from engine.run import RunError
 
@@ -231,6 +279,50 @@ def test_box_growth_resamples_grids_and_keeps_the_rendered_depth(smoke_scene, re
     else:
         # Interpolated grids describe the same field in the bigger box: the mug stays in place.
         assert silhouette_kept > 0.95 and error_after < error_before + 0.005, (error_before, error_after)
+
+
+def _occupancy(mapper, record, points):
+    group = mapper.group_of(record)
+    occupancy, _ = group.kernels.query_points(group.models, points, record.slot, points_are_world=True,
+                                              with_color=False)
+    return np.asarray(occupancy)
+
+
+def test_a_size_class_change_keeps_the_surface(smoke_scene):
+    """The trained mug moved to the largest size class (grids resampled at 3x the vertices per side,
+    MLPs kept) renders at the same depth and has the same occupancy at fixed points."""
+    mapper, sequence, reports = _trained_mapper(smoke_scene, optim=dict(SMALL["optim"], steps_per_frame=12))
+    record = mapper.records[2]  # the mug
+    assert record.size_class == 0, "a 10 cm mug has 3 mm cells in the smallest class"
+    frame = sequence[len(reports) - 1]
+    on_object = (frame.instance == record.instance_id) & (frame.depth > 0)
+    depth_before, _ = _render_depth(mapper, record, frame)
+    error_before = np.median(np.abs(depth_before[on_object] - frame.depth[on_object]))
+    assert error_before < 0.01, "the trained mug renders at its measured depth"
+    # Fixed points: a 4 mm lattice over the mug's box (object frame = world frame, no prior).
+    axes = [np.arange(lo, hi, 0.004) for lo, hi in zip(record.lower, record.upper)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    before = _occupancy(mapper, record, points)
+    steps_before = mapper.group_of(record).models.get_object(record.slot)["step"]
+    largest = len(mapper.class_specs) - 1
+    mapper._change_class([record], largest, frame_index=len(reports))
+    assert record.size_class == largest
+    assert mapper.group_of(record).models.get_object(record.slot)["step"] == steps_before
+    after = _occupancy(mapper, record, points)
+    depth_after, mask_after = _render_depth(mapper, record, frame)
+    error_after = np.median(np.abs(depth_after[on_object] - frame.depth[on_object]))
+    # Every new vertex holds the old field's value at its position, so the two fields differ only
+    # inside the new cells that straddle an old cell face, where the old trilinear field has a
+    # kink: the embedding moves by a fraction of one old cell's change, small against the
+    # occupancy MLP's transition. Measured here (f32, 25 515 points): median |change| 1e-4, 99th
+    # percentile 0.028, largest 0.14, 0.19 % of the points cross the 0.5 level, rendered depth
+    # error 1.213 -> 1.211 mm. The bounds leave 5-100x of that; a transfer that loses the grids
+    # or the MLPs, or misplaces the new grid by a cell, moves occupancy by O(0.5) at the surface.
+    difference = np.abs(after - before)
+    assert np.median(difference) < 0.01 and np.quantile(difference, 0.99) < 0.15, difference.max()
+    assert np.mean((after > 0.5) != (before > 0.5)) < 0.01
+    assert np.mean(mask_after[on_object] > 0.5) > 0.95 and error_after < error_before + 0.002, \
+        (error_before, error_after)
 
 
 def test_small_objects_are_skipped_with_a_log_line(smoke_scene, tmp_path):

@@ -103,3 +103,26 @@ def test_growth_past_a_class_moves_the_object_up_into_a_free_row(mapper):
     mapper._grow([record], [(record.lower, np.full(3, 0.2))], frame_index=4)
     assert record.size_class == 1
     assert _add_object(mapper, 10, 0.1).slot == old_slot
+
+
+def test_a_checkpoint_holds_every_class_and_the_class_of_every_object(mapper):
+    from engine import checkpoint
+    from engine.backend import select
+    from engine.mapper import Mapper
+
+    arrays, header = mapper.state_dict()
+    assert {"objects", "objects_class1", "objects_class2"} <= set(arrays)
+    restored = Mapper(mapper.config, mapper.intrinsics, 24, 32, warp_device=select("cpu").warp_device)
+    restored.load_state_dict(arrays, header)
+    assert {i: (r.size_class, r.slot) for i, r in restored.records.items()} == \
+        {i: (r.size_class, r.slot) for i, r in mapper.records.items()}
+    for size_class, group in mapper.object_groups.items():
+        want, got = group.models.state_dict(), restored.class_group(size_class).models.state_dict()
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=f"class {size_class} {name}")
+    # A checkpoint written before size classes existed (records without the field) reads as class 0.
+    old_header = dict(header, records=[{k: v for k, v in row.items() if k != "size_class"}
+                                       for row in header["records"]])
+    restored.load_state_dict({k: v for k, v in arrays.items() if not k.startswith("objects_class")}, old_header)
+    assert {r.size_class for r in restored.records.values()} == {0}
+    assert checkpoint.flatten(arrays)  # the tree flattens into .npz names (class keys have no '/')
