@@ -158,6 +158,7 @@ def test_run_tool_makes_one_entry_per_object(smoke_scene, tmp_path):
     from engine.datasets import open_sequence
     from engine.library.registration import voxel_size_for
     from engine.run import reconstruct
+    from engine.size_classes import class_state_key
 
     tiny = {"sampling": {"rays_per_object": 256, "keyframes_per_step": 2}, "keyframes": {"object_interval": 3},
             "optim": {"steps_per_frame": 1}, "background": {"enabled": False}}
@@ -182,13 +183,13 @@ def test_run_tool_makes_one_entry_per_object(smoke_scene, tmp_path):
         np.testing.assert_array_equal(entry.box_upper, record["upper"])
         # The stored parameters are the run's, bit for bit, and placed at the record's pose (scratch
         # objects: object frame = world frame) they give back the run's world -> cube map.
-        slot = record["slot"]
-        np.testing.assert_array_equal(entry.model.grid_shape, arrays["objects"]["grid_shape"][slot])
-        np.testing.assert_array_equal(entry.model.mlp_color, arrays["objects"]["mlp_color"][slot])
+        slot, models = record["slot"], arrays[class_state_key(record["size_class"])]  # its size class's models
+        np.testing.assert_array_equal(entry.model.grid_shape, models["grid_shape"][slot])
+        np.testing.assert_array_equal(entry.model.mlp_color, models["mlp_color"][slot])
         T_world_object = np.eye(4)
         T_world_object[:3, :3] = np.asarray(record["rotation"]).T
         T_world_object[:3, 3] = -np.asarray(record["rotation"]).T @ np.asarray(record["translation"])
-        np.testing.assert_allclose(entry.world_to_cube(T_world_object), arrays["objects"]["world_to_cube"][slot],
+        np.testing.assert_allclose(entry.world_to_cube(T_world_object), models["world_to_cube"][slot],
                                    atol=1e-5)
         # Keyframes are the object's own frames from the run's frame store, in the object frame.
         store_poses = np.asarray(arrays["store"]["pose"], np.float64)

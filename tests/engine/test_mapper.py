@@ -154,11 +154,14 @@ def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, 
     # rarely-seen grid vertices drift by several learning rates: between runs we measured a max of
     # 0.07-0.32 and a mean of 6e-6-2e-4. A resume that loses state moves every parameter: resetting
     # the draws' step counter on resume gave a mean of 2.8e-2. The bound sits between the two.
-    for group in ("grid_shape", "mlp_geometry", "grid_color", "mlp_color"):
-        a, b = want["objects"][group], got["objects"][group]
-        difference = np.abs(a.astype(np.float64) - b)
-        assert difference.mean() < 2e-3, (group, difference.max(), difference.mean())
-    np.testing.assert_array_equal(want["objects"]["steps"], got["objects"]["steps"])
+    classes = sorted(key for key in want if key.startswith("objects"))  # every size class's models
+    assert classes == sorted(key for key in got if key.startswith("objects"))
+    for key in classes:
+        for group in ("grid_shape", "mlp_geometry", "grid_color", "mlp_color"):
+            a, b = want[key][group], got[key][group]
+            difference = np.abs(a.astype(np.float64) - b)
+            assert difference.mean() < 2e-3, (key, group, difference.max(), difference.mean())
+        np.testing.assert_array_equal(want[key]["steps"], got[key]["steps"])
     losses_a = [json.loads(line) for line in (out / "losses.jsonl").read_text().splitlines()]
     losses_b = [json.loads(line) for line in (interrupted / "losses.jsonl").read_text().splitlines()]
     assert len(losses_a) == len(losses_b) == FRAMES

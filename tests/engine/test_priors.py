@@ -227,11 +227,14 @@ def test_a_run_with_priors_resumes_like_an_uninterrupted_one(smoke_scene, mesh_l
     want, want_header = checkpoint.load(straight / "checkpoint.npz")
     got, got_header = checkpoint.load(interrupted / "checkpoint.npz")
     # Same bound and reason as the mapper's resume test (float atomics reorder sums).
-    for group in ("grid_shape", "grid_color"):
-        difference = np.abs(want["objects"][group].astype(np.float64) - got["objects"][group])
-        assert difference.mean() < 2e-3, (group, difference.mean())
-    for group in ("mlp_geometry", "mlp_color", "frozen"):  # frozen MLPs stay the entries' bit for bit
-        np.testing.assert_array_equal(want["objects"][group], got["objects"][group])
+    classes = sorted(key for key in want if key.startswith("objects"))  # every size class's models
+    assert classes == sorted(key for key in got if key.startswith("objects"))
+    for key in classes:
+        for group in ("grid_shape", "grid_color"):
+            difference = np.abs(want[key][group].astype(np.float64) - got[key][group])
+            assert difference.mean() < 2e-3, (key, group, difference.mean())
+        for group in ("mlp_geometry", "mlp_color", "frozen"):  # frozen MLPs stay the entries' bit for bit
+            np.testing.assert_array_equal(want[key][group], got[key][group])
     assert want_header["mapper"]["keyframes"]["synthetic"] == got_header["mapper"]["keyframes"]["synthetic"]
     assert json.loads((straight / "priors.json").read_text()).keys() == \
         json.loads((interrupted / "priors.json").read_text()).keys()
