@@ -8,7 +8,10 @@ positions are mapped in float64 in the kernel, so inside/outside decisions match
 Fresh values are drawn in the kernel, only for the outside vertices, from the counter-based hash
 specified by `kernels.reference.init.fresh_grid_values` (seeded per slot): nothing of grid size
 crosses the host. The per-slot maps travel in one small upload into cached scratch arrays, so a
-growth costs one host->device copy and two launches whatever the number of objects.
+growth costs one host->device copy and two launches whatever the number of objects. The old grids
+may come from another container whose layout has other resolutions (as many levels): an object
+moving to another size class (`transfer_objects`, engine/size_classes.py); the kernels are then
+built for the (new layout, old layout) pair.
 
 A frequency-encoded model has no grid to resample: its encoding frame (the "grid" rows, see
 kernels/spec.py) is re-expressed on the host (`kernels.host.resample.reframe`), so each world
