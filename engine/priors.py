@@ -10,7 +10,8 @@ registrations; README, Object library, has the measured stall). On success the o
 1. takes the entry's frame (x_object = T_entry_world x_world): its record and its voxel cloud's
    box are re-expressed in it, and its box becomes the union of the observed box and the entry's;
 2. takes the entry's grids and MLPs (resampled from the entry's cube into that box, exactly when
-   they coincide), MLPs frozen (grids too with `freeze_grids`);
+   they coincide), MLPs frozen (grids too with `freeze_grids`), in the size class of the entry's
+   layout, then moved up to the class the box needs (engine/size_classes.py);
 3. gets synthetic keyframes: the retrieved model rendered (24 uniform samples per ray over the
    box, the render kernel's setting) at up to `synthesis_views` of the entry's stored keyframe
    poses, colour/depth/mask, in the object's projected box. They are stored once in the frame
