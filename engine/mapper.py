@@ -149,9 +149,8 @@ class Mapper:
             else:
                 moving.setdefault((record.size_class, target), []).append(record)
         seed = self._frame_seed(frame_index, salt=FRESH_VERTEX_SALT)
-        for size_class, group_records in staying.items():
-            group = self.background_group if size_class < 0 else self.class_group(size_class)
-            resample_grids(group.models, [record.slot for record in group_records],
+        for group_records in staying.values():
+            resample_grids(self.group_of(group_records[0]).models, [record.slot for record in group_records],
                            np.stack([record.world_to_cube() for record in group_records]), seed=seed,
                            reinitialise=self.config.objects.reinitialise_on_growth)
         for (_, target), group_records in moving.items():
@@ -207,7 +206,7 @@ class Mapper:
         for record in created:
             by_group.setdefault(-1 if background else record.size_class, []).append(record)
         for size_class, group_records in by_group.items():
-            group = self.background_group if size_class < 0 else self.class_group(size_class)
+            group = self.group_of(group_records[0])
             slots = [record.slot for record in group_records]
             salt = 0 if size_class <= 0 else SIZE_CLASS_SALT + size_class
             group.models.initialise(slots, seed=self._frame_seed(frame_index, salt=salt))

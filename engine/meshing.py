@@ -132,10 +132,11 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     occupancy = np.asarray(occupancy).reshape(tuple(last - first + 1))
     lattice_to_cube = np.diag([1.0 / (side - 1)] * 3 + [1.0])
     lattice_to_cube[:3, 3] = first / (side - 1)
-    lattice_to_world = cube_to_world(world_to_cube) @ lattice_to_cube
+    cube_to_world_map = cube_to_world(world_to_cube)
+    lattice_to_world = cube_to_world_map @ lattice_to_cube
     result = Extraction(None, float(occupancy.min()), float(occupancy.max()))
     if free_space is not None:
-        nodes_world = grid @ cube_to_world(world_to_cube)[:3, :3].T + cube_to_world(world_to_cube)[:3, 3]
+        nodes_world = grid @ cube_to_world_map[:3, :3].T + cube_to_world_map[:3, 3]
         free = free_space.free(nodes_world, warp_device).reshape(occupancy.shape)
         result.nodes_carved = int(np.count_nonzero(free & (occupancy > OCCUPANCY_LEVEL)))
         occupancy = np.where(free, np.zeros((), occupancy.dtype), occupancy)
