@@ -17,6 +17,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.common.errors import BackendUnavailable
+from kernels.taichi.source_positions import memoise_source_positions
 
 _initialised_backend: str | None = None
 
@@ -48,6 +49,7 @@ def init(backend: str = "cpu") -> str:
         # Several processes may share one card (the device checks compile kernel variants in
         # parallel before timing them one by one): PRIORMAP_TAICHI_MEMORY_FRACTION lowers the share.
         options["device_memory_fraction"] = float(os.environ.get("PRIORMAP_TAICHI_MEMORY_FRACTION", "0.5"))
+    memoise_source_positions()
     ti.init(arch=arch, **options)
     if backend == "gpu" and ti.lang.impl.current_cfg().arch != ti.cuda:
         raise BackendUnavailable("--backend gpu asked for CUDA, but Taichi found no CUDA device")
