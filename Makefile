@@ -12,7 +12,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 # Test processes (pytest-xdist): compiles are single-threaded, so 2 on a 2-core machine pays.
 TEST_WORKERS ?= 2
-PYTEST := $(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadgroup
+PYTEST := $(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 
 DEMO_PRESET ?= tabletop
 DEMO_FRAMES ?= 60

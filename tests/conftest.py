@@ -45,18 +45,63 @@ _DTYPE_GROUPED_MODULES = {"test_taichi_backward.py": "f64", "test_taichi_forward
 the dtype of their tests that do not take one as a parameter."""
 
 
+GROUP_SECONDS = {}
+"""Cold wall time (s) of the longest test groups, measured on the 2-core CI machine (see
+docs/development.md, Test suite timings). Groups start longest first (`make test` passes
+--no-loadscope-reorder so the collection order is the start order); unlisted groups follow in
+collection order."""
+
+
+def test_group(item) -> str:
+    """The xdist group of a test: its own `xdist_group` marker if it has one, else the paper-spec
+    kernel set of its dtype for the modules that build it, else its module."""
+    marker = item.get_closest_marker("xdist_group")
+    if marker is not None:
+        return str(marker.args[0] if marker.args else marker.kwargs.get("name", "default"))
+    module = item.path.name
+    if module in _DTYPE_GROUPED_MODULES:
+        params = getattr(item, "callspec", None)
+        dtype = params.params.get("dtype") if params is not None else None
+        return f"paper-spec-{dtype if dtype is not None else _DTYPE_GROUPED_MODULES[module]}"
+    return str(item.path.relative_to(item.config.rootpath))
+
+
 def pytest_collection_modifyitems(config, items):
     """Under `pytest -n N --dist loadgroup` (make test), one worker runs every test of a group.
 
-    Compiling kernels is most of the suite's time and each worker compiles for itself, so tests
+    Compiling kernels is much of the suite's time and each worker compiles for itself, so tests
     that share compiles must share a worker: the paper-spec kernel modules by dtype (the f32 and
-    the f64 sets each compile once), every other module as a whole (module fixtures run once).
+    the f64 sets each compile once), every other module as a whole (module fixtures run once)
+    unless its tests name their own group (a module's long end-to-end tests, spread over the
+    workers). The longest groups are collected first, so that no long group starts last.
     """
+    groups = {}
     for item in items:
-        module = item.path.name
-        group = str(item.path.relative_to(item.config.rootpath))
-        if module in _DTYPE_GROUPED_MODULES:
-            params = getattr(item, "callspec", None)
-            dtype = params.params.get("dtype") if params is not None else None
-            group = f"paper-spec-{dtype if dtype is not None else _DTYPE_GROUPED_MODULES[module]}"
-        item.add_marker(pytest.mark.xdist_group(group))
+        groups[item.nodeid] = group = test_group(item)
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(group))
+    order = {item.nodeid: index for index, item in enumerate(items)}
+    items.sort(key=lambda item: (-GROUP_SECONDS.get(groups[item.nodeid], 0.0), order[item.nodeid]))
+    _GROUP_OF.update(groups)
+
+
+_GROUP_OF: dict[str, str] = {}
+_GROUP_TIMES: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report):
+    if os.environ.get("PRIORMAP_TEST_GROUP_TIMES") and report.nodeid in _GROUP_OF:
+        group = _GROUP_OF[report.nodeid]
+        _GROUP_TIMES[group] = _GROUP_TIMES.get(group, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session):
+    """With $PRIORMAP_TEST_GROUP_TIMES = a folder, each test process writes the seconds its groups
+    took there (<worker>.json): the figures GROUP_SECONDS is set from."""
+    folder = os.environ.get("PRIORMAP_TEST_GROUP_TIMES")
+    if folder and _GROUP_TIMES:
+        import json
+
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        name = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        (Path(folder) / f"{name}.json").write_text(json.dumps(_GROUP_TIMES, indent=1, sort_keys=True))

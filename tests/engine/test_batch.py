@@ -18,9 +18,11 @@ import pytest
 from engine import cluster
 from engine.benchmarks import batch
 
-FRAMES, WIDTH, HEIGHT = 8, 160, 120
-# --preset fast with fewer rays and coarser meshes: the test checks resumption, not quality.
-TINY = {"sampling": {"rays_per_object": 256}, "background": {"rays": 256}, "meshing": {"voxel_size_m": 0.02}}
+FRAMES, WIDTH, HEIGHT = 6, 160, 120
+# --preset fast with fewer rays and coarser meshes: the test checks resumption, not quality. One size
+# class: each worker process (three, with the retry) compiles one kernel set instead of three.
+TINY = {"sampling": {"rays_per_object": 256}, "background": {"rays": 256}, "meshing": {"voxel_size_m": 0.02},
+        "model": {"larger_base_resolutions": []}}
 
 
 def _manifest(tmp_path, **changes) -> dict:

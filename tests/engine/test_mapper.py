@@ -21,7 +21,7 @@ SMALL = {
     "meshing": {"voxel_size_m": 0.005},
     "checkpoint": {"every_n_frames": 10},
 }
-FRAMES = 30
+FRAMES = 20
 SMALL_SPEC_RESOLUTIONS = load_config(SMALL).model.spec(14).resolutions
 
 
@@ -50,6 +50,8 @@ def test_every_object_gets_an_accurate_mesh(full_run, smoke_scene):
         # at least 1 cm. Small objects (mug, bowl: cells of ~4 mm) must be within 1 cm; the
         # table (cells of ~2.6 cm) within ~4 cm. A pose or transform convention error is off by
         # far more, and leaves completion near zero.
+        # Measured (20 frames, seen parts): table 0.26 cm and 86.5 % within 5 cm, mug 0.30 cm,
+        # bowl 0.33 cm, both 100 %; after 30 frames the table reached 92.0 %.
         extent = trimesh.load(info.mesh, force="mesh").extents.max()
         bound_cm = max(1.0, 1.5 * 100 * 1.1 * extent / finest)
         assert seen["acc_cm"] < bound_cm, (info.instance_id, bound_cm, seen)
@@ -135,7 +137,7 @@ def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, 
     original_step = mapper_module.Mapper.step
 
     def dying_step(self, frame):
-        if self.frames_seen == 15:
+        if self.frames_seen == 15:  # 5 frames past the checkpoint at frame 10, redone on resume
             raise KeyboardInterrupt("simulated kill")
         return original_step(self, frame)
 
@@ -177,9 +179,13 @@ def test_resumed_run_matches_uninterrupted_run(full_run, smoke_scene, tmp_path, 
 
 # Finest cells of 5 mm: the mug (13.7 cm) starts in the smallest class, the bowl (18 cm) in the
 # middle one and the table in the largest; the mug is grown into the middle class at frame 6.
-CLASS_CHANGE = dict(SMALL, model={"finest_cell_m": 0.005})
+# Checkpoints every 4 frames: the one the resume starts from (frame 8) holds the changed layout.
+# The meshes are not under test: a 2 cm lattice.
+CLASS_CHANGE = dict(SMALL, model={"finest_cell_m": 0.005}, checkpoint={"every_n_frames": 4},
+                    meshing={"voxel_size_m": 0.02})
 
 
+@pytest.mark.xdist_group("mapper-size-class-resume")  # long: a group of its own
 def test_resume_across_a_size_class_change(smoke_scene, tmp_path, monkeypatch):
     from engine import checkpoint
     from engine import mapper as mapper_module
@@ -197,16 +203,16 @@ def test_resume_across_a_size_class_change(smoke_scene, tmp_path, monkeypatch):
         return original_step(self, frame)
 
     monkeypatch.setattr(mapper_module.Mapper, "step", step)
-    frames = 16
+    frames = 10
     reconstruct(smoke_scene / "seq0", tmp_path / "whole", config=load_config(CLASS_CHANGE), frames=frames,
                 progress=False)
-    kill_at = 11
+    kill_at = 9
     with pytest.raises(KeyboardInterrupt):
         reconstruct(smoke_scene / "seq0", tmp_path / "resumed", config=load_config(CLASS_CHANGE), frames=frames,
                     progress=False)
     kill_at = None
     _, header = checkpoint.load(tmp_path / "resumed" / "checkpoint.npz")
-    assert header["mapper"]["frames_seen"] == 10
+    assert header["mapper"]["frames_seen"] == 8
     reconstruct(smoke_scene / "seq0", tmp_path / "resumed", config=load_config(CLASS_CHANGE), frames=frames,
                 resume=True, progress=False)
     want, want_header = checkpoint.load(tmp_path / "whole" / "checkpoint.npz")
@@ -245,6 +251,32 @@ def _trained_mapper(smoke_scene, frames=12, **overrides):
     return mapper, sequence, reports
 
 
+# 12 frames x 12 steps: enough for the mug to converge, so its box border is empty space.
+CONVERGED_MUG_OPTIM = dict(SMALL["optim"], steps_per_frame=12)
+
+
+@pytest.fixture(scope="module")
+def converged_mug(smoke_scene):
+    """(state_dict arrays, header, sequence, step reports) of SMALL trained 12 frames x 12 steps;
+    the box-growth and size-class tests each restore their own copy (`_restored`)."""
+    mapper, sequence, reports = _trained_mapper(smoke_scene, optim=CONVERGED_MUG_OPTIM)
+    arrays, header = mapper.state_dict()
+    return arrays, header, sequence, reports
+
+
+def _restored(converged_mug, **overrides):
+    """A fresh mapper holding the converged_mug state, under SMALL + CONVERGED_MUG_OPTIM + overrides."""
+    from engine.backend import select
+    from engine.mapper import Mapper
+
+    arrays, header, sequence, reports = converged_mug
+    config = load_config(SMALL, optim=CONVERGED_MUG_OPTIM, **overrides)
+    mapper = Mapper(config, sequence.intrinsics, sequence.intrinsics.height, sequence.intrinsics.width,
+                    warp_device=select(config.backend).warp_device)
+    mapper.load_state_dict(arrays, header)
+    return mapper, sequence, reports
+
+
 def _render_depth(mapper, record, frame):
     from kernels.taichi.field import render_image
 
@@ -257,11 +289,11 @@ def _render_depth(mapper, record, frame):
     return np.asarray(depth), np.asarray(mask)
 
 
+@pytest.mark.xdist_group("mapper-converged-mug")  # with the fixture's other users; see tests/conftest.py
 @pytest.mark.parametrize("reinitialise", [False, True])
-def test_box_growth_resamples_grids_and_keeps_the_rendered_depth(smoke_scene, reinitialise):
-    # 12 frames x 12 steps: enough for the mug to converge, so its box border is empty space.
-    mapper, sequence, reports = _trained_mapper(smoke_scene, objects={"reinitialise_on_growth": reinitialise},
-                                                optim=dict(SMALL["optim"], steps_per_frame=12))
+def test_box_growth_resamples_grids_and_keeps_the_rendered_depth(converged_mug, reinitialise):
+    # The growth under test is the one below; the training before it grew boxes with resampling.
+    mapper, sequence, reports = _restored(converged_mug, objects={"reinitialise_on_growth": reinitialise})
     assert any(report.grew for report in reports), "boxes grow while the camera discovers the objects"
     assert any(record.growths > 0 for record in mapper.records.values())
     record = mapper.records[2]  # the mug
@@ -291,10 +323,11 @@ def _occupancy(mapper, record, points):
     return np.asarray(occupancy)
 
 
-def test_a_size_class_change_keeps_the_surface(smoke_scene):
+@pytest.mark.xdist_group("mapper-converged-mug")
+def test_a_size_class_change_keeps_the_surface(converged_mug):
     """The trained mug moved to the largest size class (grids resampled at 3x the vertices per side,
     MLPs kept) renders at the same depth and has the same occupancy at fixed points."""
-    mapper, sequence, reports = _trained_mapper(smoke_scene, optim=dict(SMALL["optim"], steps_per_frame=12))
+    mapper, sequence, reports = _restored(converged_mug)
     record = mapper.records[2]  # the mug
     assert record.size_class == 0, "a 10 cm mug has 3 mm cells in the smallest class"
     frame = sequence[len(reports) - 1]
@@ -395,13 +428,18 @@ SMALL_MLP_BACKGROUND = {"model": "mlp", "mlp_frequencies": 6, "mlp_geometry_hidd
                         "mlp_color_hidden": [32]}
 
 
+@pytest.mark.xdist_group("mapper-mlp-background")  # long: a group of its own
 def test_mlp_background_trains_yields_a_mesh_and_resumes(smoke_scene):
     from engine.backend import select
     from engine.mapper import BACKGROUND_ID, Mapper
 
     # More steps and a higher MLP rate than SMALL: an MLP field needs them to cross 0.5 occupancy.
+    # The objects, not under test, take a third of SMALL's rays (the background's losses are the
+    # same bit for bit: it draws its own rays); a 2 cm lattice meshes the room in ~50k faces, not 720k.
     mapper, sequence, reports = _trained_mapper(smoke_scene, frames=12, background=SMALL_MLP_BACKGROUND,
-                                                optim=dict(SMALL["optim"], steps_per_frame=10, mlp_lr=0.005))
+                                                optim=dict(SMALL["optim"], steps_per_frame=10, mlp_lr=0.005),
+                                                sampling=dict(SMALL["sampling"], rays_per_object=256),
+                                                meshing={"voxel_size_m": 0.02})
     spec = mapper.background_group.spec
     assert spec.encoding == "frequency" and spec.geometry_widths == (39, 32, 32, 1)
     losses = [report.losses[BACKGROUND_ID][3] for report in reports if BACKGROUND_ID in report.losses]
