@@ -3,9 +3,9 @@ or not an error follows; memoising that message halves the frontend's time.
 
 Taichi 1.7 formats the message (file, line, the source line and a `^^^` hint, wrapped by
 `textwrap`) eagerly, and `ti.static` loops visit their body once per unrolled iteration, so the
-fused training pass asks for the same ~5k messages some 250k times: about half of the ~15 s
-frontend time of the mapper's kernel set on a 2-core CPU, paid in every process (the offline
-cache keys on the frontend's output, so a warm cache does not skip it). The message is a pure
+fused training pass asks for the same messages many times over: the frontend of its kernel set
+takes 2.3 s with the memo and 4.3 s without on a 2-core CPU, paid per kernel set in every
+process (the offline cache keys on the frontend's output, so a warm cache does not skip it). The message is a pure
 function of the node's position, its kind and the source lines it spans, which the memo key
 holds, so the text Taichi attaches to errors is unchanged.
 """
