@@ -47,8 +47,13 @@ def markdown_tables(metrics: dict) -> str:
     object_rows = []
     for key, entry in sorted(metrics["objects"].items(), key=lambda item: int(item[0])):
         label = f"{key} {entry['name']}" + ("" if entry["reconstructed"] else " (missing)")
-        object_rows.append(row(label, entry["surface"]["seen"], entry["surface"]["whole"]))
-    lines.append(table(object_rows))
+        object_rows.append(row(label, entry["surface"]["seen"], entry["surface"]["whole"])
+                           + [_cell(entry.get("seen_gt_area_pct"), 1)])
+    lines.append("\n".join("| " + " | ".join(r) + " |"
+                           for r in [header + ["Seen GT area %"], rule + ["---"]] + object_rows))
+    lines += ["", "Seen GT area: the share of the object's GT surface the evaluated frames show (within tau); "
+              "a method without priors completes the rest only by inference, so whole CR far above it is "
+              "completion of unseen parts."]
     scene = metrics.get("scene")
     if scene:
         lines += ["", f"**Scene level** ({scene['includes']})", "",

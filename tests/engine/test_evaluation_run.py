@@ -76,6 +76,8 @@ def test_cli_writes_json_markdown_and_figure(scene, tmp_path, capsys):
     assert (run / "eval" / "per_object.png").read_bytes()[:4] == b"\x89PNG"
     markdown = (run / "eval" / "metrics.md").read_text()
     assert "| mean (surface) |" in markdown and "ball_0" in markdown
+    ball_row = next(line for line in markdown.splitlines() if line.startswith("| 2 ball_0 |"))
+    assert ball_row.endswith(f"| {saved['objects']['2']['seen_gt_area_pct']:.1f} |")  # the seen GT area column
     assert "| mean (vertex) |" in capsys.readouterr().out
 
 
