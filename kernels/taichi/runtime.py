@@ -5,6 +5,7 @@ name (`dtype("f32")`), host arrays to device arrays (`as_ndarray`), `sync()` and
 """
 from __future__ import annotations
 
+import atexit
 import collections
 import ctypes
 import functools
@@ -51,10 +52,19 @@ def init(backend: str = "cpu") -> str:
         options["device_memory_fraction"] = float(os.environ.get("PRIORMAP_TAICHI_MEMORY_FRACTION", "0.5"))
     memoise_source_positions()
     ti.init(arch=arch, **options)
+    atexit.register(_write_offline_cache)
     if backend == "gpu" and ti.lang.impl.current_cfg().arch != ti.cuda:
         raise BackendUnavailable("--backend gpu asked for CUDA, but Taichi found no CUDA device")
     _initialised_backend = backend
     return backend
+
+
+def _write_offline_cache() -> None:
+    """Finalise Taichi's program at exit, which is when it writes the kernels it compiled to its offline
+    cache. Interpreter shutdown alone does not always destroy the program: a process that ran the mapper
+    exited without writing anything, so its next run compiled every kernel again."""
+    if ti.lang.impl.get_runtime().prog is not None:
+        ti.reset()
 
 
 def advanced_optimization(backend: str) -> bool:
