@@ -1,8 +1,10 @@
 """Object priors end to end: a library built from the smoke scene's GT meshes, reused on a second trajectory.
 
-One small mesh library (24 views of 128 px, 150 fitting steps of 1024 rays at the fast preset's
-learning rates: ~1 min on the 2-core CPU) serves every test; two mapper runs of the second
-trajectory (from scratch, and with the library) are shared by the completion tests.
+One small mesh library (24 views of 128 px, 150 fitting steps of 512 rays at the fast preset's
+learning rates: ~25 s on the 2-core CPU; 1024 rays took twice as long for a library that completes
+the second trajectory's objects about as well, CR@1cm 93.4 vs 92.3 %) serves every test; two
+30-frame mapper runs of the second trajectory (from scratch, and with the library) are shared by
+the completion tests.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI p
 
 ROOT = Path(__file__).resolve().parents[2]
 FAST_LR = {"optim": {"grid_lr": 0.02, "mlp_lr": 0.002}}
-RUN_FRAMES = 40
+RUN_FRAMES = 30
 
 
 def _build_library_tool():
@@ -40,7 +42,7 @@ def mesh_library(smoke_scene, tmp_path_factory) -> Path:
     config.write_text(json.dumps(FAST_LR))
     library = folder / "library_mesh"
     code = _build_library_tool().main(["meshes", str(smoke_scene / "seq0"), "--out", str(library), "--views", "24",
-                                       "--size", "128", "--steps", "150", "--rays", "1024", "--seed", "0",
+                                       "--size", "128", "--steps", "150", "--rays", "512", "--seed", "0",
                                        "--config", str(config), "--no-progress"])
     assert code == 0
     return library
@@ -78,22 +80,23 @@ def test_registration_study_judges_single_attempts_against_the_ground_truth(smok
     from engine.library import registration_study as study
 
     sequence = open_sequence(smoke_scene / "seq1")
-    entries = Library(mesh_library, create=False).load_all()
-    attempts = study.registration_study(entries, sequence, load_config().priors, frame_stride=len(sequence))
+    out = tmp_path / "study.json"
+    # One study, through the command line (registration_study of the first frame; its JSON holds every attempt)
+    assert study.main([str(mesh_library), str(smoke_scene / "seq1"), "--every", str(len(sequence)),
+                       "--json", str(out)]) == 0
+    assert "| all | 3 | 100.0 | 100.0 | 100.0 |" in capsys.readouterr().out
+    written = json.loads(out.read_text())
+    attempts = [study.StudyAttempt(**row) for row in written["attempts"]]  # a field missing or extra raises
     assert sorted(a.instance_id for a in attempts) == sorted(info.instance_id for info in sequence.objects)
     for attempt in attempts:
         assert attempt.validated and attempt.right_entry, attempt
         assert attempt.add_s_m < 0.005 and attempt.centre_m < 0.01, attempt
     summary = study.summarise(attempts, add_s_m=0.01)
+    assert written["summary"] == summary
     assert summary["all"]["attempts"] == len(attempts) and summary["all"]["right_pose_pct"] == 100.0
     # a pose bound below every ADD-S turns each right entry into a wrong pose, and nothing else
     strict = study.summarise(attempts, add_s_m=min(a.add_s_m for a in attempts) / 2)
     assert strict["all"]["right_entry_pct"] == 100.0 and strict["all"]["right_pose_pct"] == 0.0
-    out = tmp_path / "study.json"
-    assert study.main([str(mesh_library), str(smoke_scene / "seq1"), "--every", str(len(sequence)),
-                       "--json", str(out)]) == 0
-    assert "| all | 3 | 100.0 | 100.0 | 100.0 |" in capsys.readouterr().out
-    assert len(json.loads(out.read_text())["attempts"]) == 3
     assert study.main([str(tmp_path / "no_library"), str(smoke_scene / "seq1")]) == 1
 
 
@@ -156,8 +159,12 @@ def test_mesh_library_completes_objects_better_than_from_scratch(second_trajecto
     (_, scratch), (prior_run, priors) = second_trajectory_runs["scratch"], second_trajectory_runs["priors"]
     report = json.loads((prior_run / "priors.json").read_text())
     assert all(item["registered"] for item in report.values()), report
+    # Measured over 30 frames: CR@1cm 92.3 % with priors, 57.4 % from scratch (the table, half unseen: 77.8
+    # vs 15.4 %), completion 0.41 vs 7.83 cm. A library of untrained models (1 fitting step) still gives the
+    # objects its boxes: 67.3 %, so the bound is +20 points (40 frames had 70.2 % from scratch and 69.8 %
+    # untrained, bound +5). The completion check alone would pass that library too (3.04 cm).
     whole = {name: m["object_mean"]["surface"]["whole"] for name, m in (("scratch", scratch), ("priors", priors))}
-    assert whole["priors"]["cr_1cm_pct"] > whole["scratch"]["cr_1cm_pct"] + 5.0, whole
+    assert whole["priors"]["cr_1cm_pct"] > whole["scratch"]["cr_1cm_pct"] + 20.0, whole
     assert whole["priors"]["comp_cm"] < whole["scratch"]["comp_cm"], whole
 
 
@@ -191,6 +198,7 @@ def test_keyframe_synthesis_keeps_parts_the_second_video_never_sees(smoke_scene,
         after = trimesh.load(prior_run / "meshes" / f"obj_{info.instance_id}.ply", force="mesh")
         ratio_before = np.mean(point_to_surface_distance(before, unseen) < 0.01)
         ratio_after = np.mean(point_to_surface_distance(after, unseen) < 0.01)
+        # measured (before -> after): table 0.705 -> 0.721, mug 1.000 -> 0.985, bowl 1.000 -> 1.000
         assert ratio_after >= ratio_before - 0.10, (info.name, ratio_before, ratio_after)
         checked += 1
     assert checked >= 2
@@ -203,9 +211,13 @@ def test_a_run_with_priors_resumes_like_an_uninterrupted_one(smoke_scene, mesh_l
     from engine import mapper as mapper_module
     from engine.run import reconstruct
 
+    # Short-run sizes that leave what is compared alone: the fast preset's meshing lattice (meshes are not
+    # compared) and 3 synthetic views an object instead of 12 (rendering them was most of the run's time);
+    # each step still draws 2 of the 3 at random, a draw the resumed run must repeat.
     config = {"sampling": {"rays_per_object": 512, "keyframes_per_step": 4}, "keyframes": {"object_interval": 3},
               "optim": {"steps_per_frame": 2, "grid_lr": 0.02, "mlp_lr": 0.002}, "background": {"enabled": False},
-              "checkpoint": {"every_n_frames": 4}, "priors": {"library": str(mesh_library), "mode": "gt"}}
+              "checkpoint": {"every_n_frames": 4}, "meshing": {"voxel_size_m": 0.01},
+              "priors": {"library": str(mesh_library), "mode": "gt", "synthesis_views": 3}}
     frames = 9
     straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
     reconstruct(smoke_scene / "seq1", straight, config=load_config(config), frames=frames, progress=False,
@@ -235,6 +247,7 @@ def test_a_run_with_priors_resumes_like_an_uninterrupted_one(smoke_scene, mesh_l
             assert difference.mean() < 2e-3, (key, group, difference.mean())
         for group in ("mlp_geometry", "mlp_color", "frozen"):  # frozen MLPs stay the entries' bit for bit
             np.testing.assert_array_equal(want[key][group], got[key][group])
+    assert want_header["mapper"]["keyframes"]["synthetic"]  # the objects have synthetic keyframes to restore
     assert want_header["mapper"]["keyframes"]["synthetic"] == got_header["mapper"]["keyframes"]["synthetic"]
     assert json.loads((straight / "priors.json").read_text()).keys() == \
         json.loads((interrupted / "priors.json").read_text()).keys()
