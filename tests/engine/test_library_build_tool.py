@@ -161,11 +161,15 @@ def test_run_tool_makes_one_entry_per_object(smoke_scene, tmp_path):
     from engine.size_classes import class_state_key
 
     tiny = {"sampling": {"rays_per_object": 256, "keyframes_per_step": 2}, "keyframes": {"object_interval": 3},
-            "optim": {"steps_per_frame": 1}, "background": {"enabled": False}}
+            "optim": {"steps_per_frame": 1}, "background": {"enabled": False},
+            "meshing": {"voxel_size_m": 0.01}}  # the fast preset's lattice: the run's meshes are not looked at
     run_dir = tmp_path / "run_a"
     reconstruct(smoke_scene / "seq0", run_dir, config=load_config(tiny), frames=6, progress=False)
     library_dir = tmp_path / "library"
-    assert build_library_main(["run", str(run_dir), "--out", str(library_dir), "--views", "2", "--no-progress"]) == 0
+    # Half-size renders: a quarter of the pixels to render, through the intrinsics scaling and the mask
+    # resampling that full-size renders skip.
+    assert build_library_main(["run", str(run_dir), "--out", str(library_dir), "--views", "2", "--render-scale", "0.5",
+                               "--no-progress"]) == 0
 
     arrays, header = checkpoint.load(run_dir / "checkpoint.npz")
     records = {r["instance_id"]: r for r in header["mapper"]["records"]}
