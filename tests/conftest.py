@@ -45,7 +45,14 @@ _DTYPE_GROUPED_MODULES = {"test_taichi_backward.py": "f64", "test_taichi_forward
 the dtype of their tests that do not take one as a parameter."""
 
 
-GROUP_SECONDS = {}
+GROUP_SECONDS = {
+    "tests/engine/test_batch.py": 150, "tests/engine/test_priors.py": 150, "tests/engine/test_mapper.py": 110,
+    "paper-spec-f64": 80, "tests/engine/test_parallel_build.py": 60, "tests/engine/test_ablation_growth.py": 60,
+    "paper-spec-f32": 57, "mapper-converged-mug": 50, "mapper-mlp-background": 50, "tests/scenes/test_layout.py": 43,
+    "mapper-size-class-resume": 43, "tests/engine/test_library_build_tool.py": 40,
+    "tests/scenes/test_generator.py": 33, "tests/engine/test_library_registration.py": 31,
+    "tests/kernels/test_taichi_frequency.py": 30,
+}
 """Cold wall time (s) of the longest test groups, measured on the 2-core CI machine (see
 docs/development.md, Test suite timings). Groups start longest first (`make test` passes
 --no-loadscope-reorder so the collection order is the start order); unlisted groups follow in
