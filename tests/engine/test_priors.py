@@ -146,7 +146,8 @@ def second_trajectory_runs(smoke_scene, mesh_library, tmp_path_factory):
     for name, library in (("scratch", None), ("priors", mesh_library)):
         config = load_config(preset="fast", background={"enabled": False})
         if library is not None:
-            config.priors.library = str(library)
+            # 6 synthetic views an object, not 12: rendering them was a third of the run
+            config.priors.library, config.priors.synthesis_views = str(library), 6
         run_dir = folder / name
         reconstruct(smoke_scene / "seq1", run_dir, config=config, frames=RUN_FRAMES, progress=False, log=lambda m: None)
         results[name] = (run_dir, evaluate_run(run_dir, smoke_scene, evaluation))
@@ -159,10 +160,10 @@ def test_mesh_library_completes_objects_better_than_from_scratch(second_trajecto
     (_, scratch), (prior_run, priors) = second_trajectory_runs["scratch"], second_trajectory_runs["priors"]
     report = json.loads((prior_run / "priors.json").read_text())
     assert all(item["registered"] for item in report.values()), report
-    # Measured over 30 frames: CR@1cm 92.3 % with priors, 57.4 % from scratch (the table, half unseen: 77.8
-    # vs 15.4 %), completion 0.41 vs 7.83 cm. A library of untrained models (1 fitting step) still gives the
-    # objects its boxes: 67.3 %, so the bound is +20 points (40 frames had 70.2 % from scratch and 69.8 %
-    # untrained, bound +5). The completion check alone would pass that library too (3.04 cm).
+    # Measured over 30 frames: CR@1cm 91.7 % with priors, 57.4 % from scratch (the table, half unseen, is
+    # 15.4 % from scratch), completion 0.43 vs 7.83 cm. A library of untrained models (1 fitting step) still
+    # gives the objects its boxes: 65.0 %, so the bound is +20 points (40 frames had 70.2 % from scratch and
+    # 69.8 % untrained, bound +5). The completion check alone would pass that library too (2.13 cm).
     whole = {name: m["object_mean"]["surface"]["whole"] for name, m in (("scratch", scratch), ("priors", priors))}
     assert whole["priors"]["cr_1cm_pct"] > whole["scratch"]["cr_1cm_pct"] + 20.0, whole
     assert whole["priors"]["comp_cm"] < whole["scratch"]["comp_cm"], whole
@@ -198,7 +199,7 @@ def test_keyframe_synthesis_keeps_parts_the_second_video_never_sees(smoke_scene,
         after = trimesh.load(prior_run / "meshes" / f"obj_{info.instance_id}.ply", force="mesh")
         ratio_before = np.mean(point_to_surface_distance(before, unseen) < 0.01)
         ratio_after = np.mean(point_to_surface_distance(after, unseen) < 0.01)
-        # measured (before -> after): table 0.705 -> 0.721, mug 1.000 -> 0.985, bowl 1.000 -> 1.000
+        # measured (before -> after): table 0.705 -> 0.696, mug 1.000 -> 0.988, bowl 1.000 -> 1.000
         assert ratio_after >= ratio_before - 0.10, (info.name, ratio_before, ratio_after)
         checked += 1
     assert checked >= 2
