@@ -16,7 +16,7 @@ import pytest
 
 from engine.config import load_config
 from engine.datasets import open_sequence
-from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, pose_error
+from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation
 from engine.library.store import Library
 
 pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
@@ -54,39 +54,55 @@ def _observation(sequence, instance_id: int, category: str | None, position: int
                              frame.T_wc, frame.intrinsics, category)
 
 
-def test_library_retrieves_and_registers_every_object_of_a_second_trajectory(smoke_scene, mesh_library):
-    sequence = open_sequence(smoke_scene / "seq1")
-    entries = Library(mesh_library, create=False).load_all()
-    truth = GroundTruthMatcher(entries, sequence.objects)
-    matcher = AutoMatcher(entries, load_config().priors)
-    for info in sequence.objects:
-        match = matcher.match(_observation(sequence, info.instance_id, info.category))
-        expected_entry, expected_pose = truth.expected(info.instance_id)
-        assert match.success, (info.name, match.reason, match.candidates)
-        assert match.entry_name == expected_entry.name, (info.name, match.candidates)
+@pytest.fixture(scope="module")
+def first_frame_study(smoke_scene, mesh_library, tmp_path_factory):
+    """(exit code, printed summary, written JSON) of the registration study of the second trajectory's
+    first frame, run once through its command line: every object is matched as the mapper matches it on
+    first sight (AutoMatcher: retrieval, registration, validation) and judged against the ground truth."""
+    import contextlib
+    import io
+    import json
+
+    from engine.library import registration_study as study
+
+    out = tmp_path_factory.mktemp("study") / "study.json"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = study.main([str(mesh_library), str(smoke_scene / "seq1"),
+                           "--every", str(len(open_sequence(smoke_scene / "seq1"))), "--json", str(out)])
+    return code, printed.getvalue(), json.loads(out.read_text()) if out.exists() else None
+
+
+def _study_attempts(written: dict) -> list:
+    from engine.library.registration_study import StudyAttempt
+
+    return [StudyAttempt(**row) for row in written["attempts"]]  # a field missing or extra raises
+
+
+def test_library_retrieves_and_registers_every_object_of_a_second_trajectory(smoke_scene, first_frame_study):
+    code, _, written = first_frame_study
+    assert code == 0
+    attempts = {attempt.instance_id: attempt for attempt in _study_attempts(written)}
+    for info in open_sequence(smoke_scene / "seq1").objects:
+        attempt = attempts[info.instance_id]
+        assert attempt.validated, (info.name, attempt.reason)
+        assert attempt.right_entry, (info.name, attempt.entry_name)
         # Symmetry-aware pose error (ADD-S, as BOP does for symmetric objects): the bowl spins
         # freely, the table has a half-turn symmetry, and the mug's yaw is fixed only by a handle
         # half hidden in this view (measured: ADD-S 2.4 mm with the yaw 5-107 degrees off, seed
         # dependent). The centre error is the issue's 1 cm bound; ADD-S < 5 mm rejects flips and
         # wrong objects (an upside-down mug is centimetres off), not millimetre shifts.
-        error = pose_error(expected_entry, match.T_world_entry, expected_pose)
-        assert error["centre_m"] < 0.01 and error["add_s_m"] < 0.005, (info.name, error)
+        assert attempt.centre_m < 0.01 and attempt.add_s_m < 0.005, (info.name, attempt)
 
 
-def test_registration_study_judges_single_attempts_against_the_ground_truth(smoke_scene, mesh_library, tmp_path,
-                                                                            capsys):
-    import json
-
+def test_registration_study_judges_single_attempts_against_the_ground_truth(smoke_scene, first_frame_study,
+                                                                            tmp_path):
     from engine.library import registration_study as study
 
+    code, printed, written = first_frame_study
+    assert code == 0 and "| all | 3 | 100.0 | 100.0 | 100.0 |" in printed
+    attempts = _study_attempts(written)
     sequence = open_sequence(smoke_scene / "seq1")
-    out = tmp_path / "study.json"
-    # One study, through the command line (registration_study of the first frame; its JSON holds every attempt)
-    assert study.main([str(mesh_library), str(smoke_scene / "seq1"), "--every", str(len(sequence)),
-                       "--json", str(out)]) == 0
-    assert "| all | 3 | 100.0 | 100.0 | 100.0 |" in capsys.readouterr().out
-    written = json.loads(out.read_text())
-    attempts = [study.StudyAttempt(**row) for row in written["attempts"]]  # a field missing or extra raises
     assert sorted(a.instance_id for a in attempts) == sorted(info.instance_id for info in sequence.objects)
     for attempt in attempts:
         assert attempt.validated and attempt.right_entry, attempt
