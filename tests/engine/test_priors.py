@@ -1,8 +1,8 @@
 """Object priors end to end: a library built from the smoke scene's GT meshes, reused on a second trajectory.
 
 One small mesh library (24 views of 128 px, 150 fitting steps of 512 rays at the fast preset's
-learning rates: ~25 s on the 2-core CPU; 1024 rays took twice as long for a library that completes
-the second trajectory's objects about as well, CR@1cm 93.4 vs 92.3 %) serves every test; two
+learning rates: ~25 s on the 2-core CPU; 1024 rays took twice as long and completed the second
+trajectory's objects about as well, CR@1cm 93.4 vs 92.3 % over 30 frames) serves every test; two
 30-frame mapper runs of the second trajectory (from scratch, and with the library) are shared by
 the completion tests.
 """
