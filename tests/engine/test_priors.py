@@ -1,8 +1,8 @@
 """Object priors end to end: a library built from the smoke scene's GT meshes, reused on a second trajectory.
 
 One small mesh library (24 views of 128 px, 150 fitting steps of 512 rays at the fast preset's
-learning rates: ~25 s on the 2-core CPU; 1024 rays took twice as long for a library that completes
-the second trajectory's objects about as well, CR@1cm 93.4 vs 92.3 %) serves every test; two
+learning rates: ~25 s on the 2-core CPU; 1024 rays took twice as long and completed the second
+trajectory's objects about as well, CR@1cm 93.4 vs 92.3 % over 30 frames) serves every test; two
 30-frame mapper runs of the second trajectory (from scratch, and with the library) are shared by
 the completion tests.
 """
@@ -16,7 +16,7 @@ import pytest
 
 from engine.config import load_config
 from engine.datasets import open_sequence
-from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, pose_error
+from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation
 from engine.library.store import Library
 
 pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
@@ -54,39 +54,55 @@ def _observation(sequence, instance_id: int, category: str | None, position: int
                              frame.T_wc, frame.intrinsics, category)
 
 
-def test_library_retrieves_and_registers_every_object_of_a_second_trajectory(smoke_scene, mesh_library):
-    sequence = open_sequence(smoke_scene / "seq1")
-    entries = Library(mesh_library, create=False).load_all()
-    truth = GroundTruthMatcher(entries, sequence.objects)
-    matcher = AutoMatcher(entries, load_config().priors)
-    for info in sequence.objects:
-        match = matcher.match(_observation(sequence, info.instance_id, info.category))
-        expected_entry, expected_pose = truth.expected(info.instance_id)
-        assert match.success, (info.name, match.reason, match.candidates)
-        assert match.entry_name == expected_entry.name, (info.name, match.candidates)
+@pytest.fixture(scope="module")
+def first_frame_study(smoke_scene, mesh_library, tmp_path_factory):
+    """(exit code, printed summary, written JSON) of the registration study of the second trajectory's
+    first frame, run once through its command line: every object is matched as the mapper matches it on
+    first sight (AutoMatcher: retrieval, registration, validation) and judged against the ground truth."""
+    import contextlib
+    import io
+    import json
+
+    from engine.library import registration_study as study
+
+    out = tmp_path_factory.mktemp("study") / "study.json"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = study.main([str(mesh_library), str(smoke_scene / "seq1"),
+                           "--every", str(len(open_sequence(smoke_scene / "seq1"))), "--json", str(out)])
+    return code, printed.getvalue(), json.loads(out.read_text()) if out.exists() else None
+
+
+def _study_attempts(written: dict) -> list:
+    from engine.library.registration_study import StudyAttempt
+
+    return [StudyAttempt(**row) for row in written["attempts"]]  # a field missing or extra raises
+
+
+def test_library_retrieves_and_registers_every_object_of_a_second_trajectory(smoke_scene, first_frame_study):
+    code, _, written = first_frame_study
+    assert code == 0
+    attempts = {attempt.instance_id: attempt for attempt in _study_attempts(written)}
+    for info in open_sequence(smoke_scene / "seq1").objects:
+        attempt = attempts[info.instance_id]
+        assert attempt.validated, (info.name, attempt.reason)
+        assert attempt.right_entry, (info.name, attempt.entry_name)
         # Symmetry-aware pose error (ADD-S, as BOP does for symmetric objects): the bowl spins
         # freely, the table has a half-turn symmetry, and the mug's yaw is fixed only by a handle
         # half hidden in this view (measured: ADD-S 2.4 mm with the yaw 5-107 degrees off, seed
         # dependent). The centre error is the issue's 1 cm bound; ADD-S < 5 mm rejects flips and
         # wrong objects (an upside-down mug is centimetres off), not millimetre shifts.
-        error = pose_error(expected_entry, match.T_world_entry, expected_pose)
-        assert error["centre_m"] < 0.01 and error["add_s_m"] < 0.005, (info.name, error)
+        assert attempt.centre_m < 0.01 and attempt.add_s_m < 0.005, (info.name, attempt)
 
 
-def test_registration_study_judges_single_attempts_against_the_ground_truth(smoke_scene, mesh_library, tmp_path,
-                                                                            capsys):
-    import json
-
+def test_registration_study_judges_single_attempts_against_the_ground_truth(smoke_scene, first_frame_study,
+                                                                            tmp_path):
     from engine.library import registration_study as study
 
+    code, printed, written = first_frame_study
+    assert code == 0 and "| all | 3 | 100.0 | 100.0 | 100.0 |" in printed
+    attempts = _study_attempts(written)
     sequence = open_sequence(smoke_scene / "seq1")
-    out = tmp_path / "study.json"
-    # One study, through the command line (registration_study of the first frame; its JSON holds every attempt)
-    assert study.main([str(mesh_library), str(smoke_scene / "seq1"), "--every", str(len(sequence)),
-                       "--json", str(out)]) == 0
-    assert "| all | 3 | 100.0 | 100.0 | 100.0 |" in capsys.readouterr().out
-    written = json.loads(out.read_text())
-    attempts = [study.StudyAttempt(**row) for row in written["attempts"]]  # a field missing or extra raises
     assert sorted(a.instance_id for a in attempts) == sorted(info.instance_id for info in sequence.objects)
     for attempt in attempts:
         assert attempt.validated and attempt.right_entry, attempt
@@ -146,7 +162,8 @@ def second_trajectory_runs(smoke_scene, mesh_library, tmp_path_factory):
     for name, library in (("scratch", None), ("priors", mesh_library)):
         config = load_config(preset="fast", background={"enabled": False})
         if library is not None:
-            config.priors.library = str(library)
+            # 6 synthetic views an object, not 12: rendering them was a third of the run
+            config.priors.library, config.priors.synthesis_views = str(library), 6
         run_dir = folder / name
         reconstruct(smoke_scene / "seq1", run_dir, config=config, frames=RUN_FRAMES, progress=False, log=lambda m: None)
         results[name] = (run_dir, evaluate_run(run_dir, smoke_scene, evaluation))
@@ -159,10 +176,10 @@ def test_mesh_library_completes_objects_better_than_from_scratch(second_trajecto
     (_, scratch), (prior_run, priors) = second_trajectory_runs["scratch"], second_trajectory_runs["priors"]
     report = json.loads((prior_run / "priors.json").read_text())
     assert all(item["registered"] for item in report.values()), report
-    # Measured over 30 frames: CR@1cm 92.3 % with priors, 57.4 % from scratch (the table, half unseen: 77.8
-    # vs 15.4 %), completion 0.41 vs 7.83 cm. A library of untrained models (1 fitting step) still gives the
-    # objects its boxes: 67.3 %, so the bound is +20 points (40 frames had 70.2 % from scratch and 69.8 %
-    # untrained, bound +5). The completion check alone would pass that library too (3.04 cm).
+    # Measured over 30 frames: CR@1cm 91.7 % with priors, 57.4 % from scratch (the table, half unseen, is
+    # 15.4 % from scratch), completion 0.43 vs 7.83 cm. A library of untrained models (1 fitting step) still
+    # gives the objects its boxes: 65.0 %, so the bound is +20 points (40 frames had 70.2 % from scratch and
+    # 69.8 % untrained, bound +5). The completion check alone would pass that library too (2.13 cm).
     whole = {name: m["object_mean"]["surface"]["whole"] for name, m in (("scratch", scratch), ("priors", priors))}
     assert whole["priors"]["cr_1cm_pct"] > whole["scratch"]["cr_1cm_pct"] + 20.0, whole
     assert whole["priors"]["comp_cm"] < whole["scratch"]["comp_cm"], whole
@@ -198,7 +215,7 @@ def test_keyframe_synthesis_keeps_parts_the_second_video_never_sees(smoke_scene,
         after = trimesh.load(prior_run / "meshes" / f"obj_{info.instance_id}.ply", force="mesh")
         ratio_before = np.mean(point_to_surface_distance(before, unseen) < 0.01)
         ratio_after = np.mean(point_to_surface_distance(after, unseen) < 0.01)
-        # measured (before -> after): table 0.705 -> 0.721, mug 1.000 -> 0.985, bowl 1.000 -> 1.000
+        # measured (before -> after): table 0.705 -> 0.696, mug 1.000 -> 0.988, bowl 1.000 -> 1.000
         assert ratio_after >= ratio_before - 0.10, (info.name, ratio_before, ratio_after)
         checked += 1
     assert checked >= 2
