@@ -187,9 +187,17 @@ def scene(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def local_ray():
     ray = pytest.importorskip("ray")
+    # Ray runs its workers at niceness 15: beside the other xdist worker's compiles they starved, and
+    # the kill-and-retry test took 400-450 s of a cold `make test` instead of ~90 s alone.
+    niceness = os.environ.get("RAY_worker_niceness")
+    os.environ["RAY_worker_niceness"] = "0"
     cluster.start_local(num_cpus=2)
     yield ray
     ray.shutdown()
+    if niceness is None:
+        os.environ.pop("RAY_worker_niceness")
+    else:
+        os.environ["RAY_worker_niceness"] = niceness
 
 
 def _kill_after_first_checkpoint(run_dir: Path, task_file: Path, killed: list, stop: threading.Event):
