@@ -175,17 +175,22 @@ class ObjectConfig:
     """Most voxels of one object's cloud (memory per object is fixed by it); the voxel doubles for
     an object whose cloud would exceed it."""
     cloud_edge_window_px: int = 2
-    """Half-size of the window searched for nearer same-id pixels, pixels (0 = keep every pixel):
-    mask pixels at a depth edge often carry the depth of the surface behind."""
+    """Widest band of mask pixels behind the object's own depth edge that is dropped, pixels (0 =
+    keep every pixel): a dilated or misaligned mask carries the depth of the surface behind."""
     cloud_edge_jump_m: float = 0.05
-    """A masked pixel this much farther than a same-id pixel in its window is dropped, metres."""
+    """Depth step between adjacent same-id pixels that makes an edge, metres: the farther pixel
+    starts a dropped band; a steady slope (surfaces seen at grazing angles) is kept."""
     cloud_min_frames: int = 2
     """A voxel reaches the box only if seen in at least this many distinct frames."""
     cloud_min_neighbours: int = 1
     """A voxel reaches the box only if at least this many of its 26 neighbour voxels are occupied."""
     cloud_min_component_frac: float = 0.5
     """A voxel reaches the box only if its connected component has this fraction of the largest
-    component's voxels."""
+    component's voxels or `cloud_min_component_area_m2` of surface."""
+    cloud_min_component_area_m2: float = 0.02
+    """Surface (voxels x voxel face area) that admits a component whatever its fraction, m^2 (0 =
+    the fraction alone): a large part seen apart from the rest of the object (a chair's seat) is
+    no stray."""
 
     def cloud(self):
         """Settings of the objects' voxel clouds and boxes (kernels.warp.pointcloud)."""
@@ -194,7 +199,8 @@ class ObjectConfig:
                                  edge_window=self.cloud_edge_window_px,
                                  edge_jump=self.cloud_edge_jump_m, min_frames=self.cloud_min_frames,
                                  min_neighbours=self.cloud_min_neighbours, box_margin=self.box_margin_frac,
-                                 min_component_fraction=self.cloud_min_component_frac)
+                                 min_component_fraction=self.cloud_min_component_frac,
+                                 min_component_area=self.cloud_min_component_area_m2)
 
 
 @dataclasses.dataclass
@@ -729,6 +735,9 @@ def validate(config: MapperConfig) -> None:
         raise ConfigError(f"priors.retry_pixel_factor: must exceed 1, got {priors.retry_pixel_factor}")
     if not 0.0 <= priors.synthesis_fraction < 1.0:
         raise ConfigError(f"priors.synthesis_fraction: must be in [0, 1), got {priors.synthesis_fraction}")
+    if not config.objects.cloud_min_component_area_m2 >= 0:
+        raise ConfigError(f"objects.cloud_min_component_area_m2: must be at least 0, got "
+                          f"{config.objects.cloud_min_component_area_m2}")
     fractions = {"objects.pause_loss_range_frac": (config.objects.pause_loss_range_frac, math.inf),
                  "meshing.min_component_area_frac": (config.meshing.min_component_area_frac, 1.0),
                  "objects.cloud_min_component_frac": (config.objects.cloud_min_component_frac, 1.0),

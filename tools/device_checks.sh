@@ -34,6 +34,7 @@
 # mapper scaling`; call 3 while warm carry device_cache `bash tools/device_checks.sh e2e`; call 4
 # `bash tools/device_checks.sh tests` if device time is left. Each call must end within 600 s.
 # E2E_BACKEND=cpu E2E_FRAMES=4 E2E_PRESET=fast rehearse the e2e path on the CPU machine.
+# E2E_SCENES="tabletop:60" (name:frames, space-separated) picks the e2e scenes.
 set -uo pipefail
 out=${OUT:-/tmp/priormap_device}
 logs="$out/logs"
@@ -274,7 +275,7 @@ for what in "$@"; do
     fi
     export MUJOCO_GL=egl
     rm -rf "$data"
-    for scene in tabletop:${E2E_FRAMES:-200} room:${E2E_FRAMES:-120}; do
+    for scene in ${E2E_SCENES:-tabletop:${E2E_FRAMES:-200} room:${E2E_FRAMES:-120}}; do
       name=${scene%:*}
       frames=${scene#*:}
       time_it "generate $name ($frames frames)" "$logs/generate_$name.txt" 400 python tools/generate_scene.py \

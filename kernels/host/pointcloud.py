@@ -31,9 +31,11 @@ class ObjectCloudConfig:
     """Once an object exists, a frame counts for it with this many mask pixels (0: min_mask_pixels,
     the paper): partial, occluded views still grow its cloud and box."""
     edge_window: int = 2
-    """Half-size of the window searched for nearer same-id pixels, pixels (0 = keep every pixel)."""
+    """Widest band behind an object's own depth edge that is dropped, pixels (0 = keep every pixel;
+    `kernels.reference.pointcloud.behind_own_edge`)."""
     edge_jump: float = 0.05
-    """A masked pixel this much farther than a same-id pixel in its window is dropped, metres."""
+    """Depth step between adjacent same-id pixels that makes an edge, metres: the farther pixel
+    starts a dropped band; a steady slope (grazing views) is kept."""
     min_frames: int = 2
     """A voxel reaches the box only if seen in at least this many distinct frames."""
     min_neighbours: int = 1
@@ -42,6 +44,9 @@ class ObjectCloudConfig:
     """Fraction of the box extent added when a box grows (half on each side; paper: 10 %)."""
     min_component_fraction: float = 0.5
     """A voxel reaches the box only if its connected component has this fraction of the largest one's voxels."""
+    min_component_area: float = 0.02
+    """...or at least this much surface, m^2 (its voxels times the voxel's face area; 0 = the
+    fraction alone): a large part seen apart from the rest (a chair's seat) is no stray."""
     max_coarsenings: int = 16
     """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
 
@@ -60,6 +65,8 @@ class ObjectCloudConfig:
             raise ValueError("min_mask_pixels, min_frames must be >= 1 and min_neighbours in [0, 26]")
         if not 0 <= self.min_component_fraction <= 1:
             raise ValueError(f"min_component_fraction must lie in [0, 1], got {self.min_component_fraction}")
+        if not self.min_component_area >= 0:
+            raise ValueError(f"min_component_area must be >= 0 m^2, got {self.min_component_area}")
         if self.edge_window < 0 or not self.edge_jump > 0:
             raise ValueError("edge_window must be >= 0 pixels and edge_jump > 0 metres")
         if self.box_margin < 0:
@@ -162,21 +169,31 @@ def union_roots(a: np.ndarray, b: np.ndarray, count: int) -> np.ndarray:
             parent = compressed
 
 
-def large_components(keys: np.ndarray, min_fraction: float) -> np.ndarray:
-    """[N] bool: voxel belongs to a 26-connected component with >= min_fraction of the largest's size."""
+def min_component_voxels(config: ObjectCloudConfig, voxel_size: float) -> float:
+    """Voxels of a component with `config.min_component_area` of surface at `voxel_size` (inf: off)."""
+    if config.min_component_area <= 0:
+        return np.inf
+    return float(np.ceil(config.min_component_area / voxel_size ** 2 - 1e-9))
+
+
+def large_components(keys: np.ndarray, min_fraction: float, min_voxels: float = np.inf) -> np.ndarray:
+    """[N] bool: voxel belongs to a 26-connected component with >= min_fraction of the largest's
+    size or >= min_voxels voxels."""
     count = len(keys)
     if count == 0 or min_fraction <= 0:
         return np.ones(count, bool)
     parent = union_roots(*sorted_neighbour_pairs(keys), count)
     sizes = np.bincount(parent, minlength=count)
-    return sizes[parent] >= min_fraction * sizes.max()
+    return (sizes[parent] >= min_fraction * sizes.max()) | (sizes[parent] >= min_voxels)
 
 
-def accepted_voxels(keys, frames, neighbours, config: ObjectCloudConfig) -> np.ndarray:
-    """[N] bool: the voxels that shape the box (rules (a)-(c) of the module docstring)."""
+def accepted_voxels(keys, frames, neighbours, config: ObjectCloudConfig, voxel_size: float) -> np.ndarray:
+    """[N] bool: the voxels that shape the box (rules (a)-(c) of the module docstring) of a cloud
+    whose voxels are `voxel_size` metres."""
     candidate = (frames >= config.min_frames) & (neighbours >= config.min_neighbours)
     accepted = np.zeros(len(keys), bool)
-    accepted[candidate] = large_components(keys[candidate], config.min_component_fraction)
+    accepted[candidate] = large_components(keys[candidate], config.min_component_fraction,
+                                           min_component_voxels(config, voxel_size))
     return accepted
 
 

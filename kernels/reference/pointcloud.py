@@ -5,10 +5,14 @@ Per frame (`integrate`):
 1. Pixel counts: an object (instance id != 0) counts in a frame only if at least
    `min_mask_pixels` (100) pixels carry its id. Objects that never count get no slot.
 2. Back-projection: every pixel of a counted object with depth > 0 becomes a world point, unless
-   a pixel of the same id within `edge_window` (2) pixels has valid depth nearer by more than
-   `edge_jump` (5 cm): such a pixel sits behind the object's own silhouette edge, where a dilated
-   or misaligned mask spills onto the background (a band that persists over frames and would
-   otherwise pass rule 5).
+   it lies in a band behind the object's own depth edge (`behind_own_edge`): the pixel is farther
+   by more than `edge_jump` (5 cm) than an adjacent (8-neighbour) pixel of the same id, or it
+   reaches such a pixel through at most `edge_window` (2) adjacent same-id pixels, each step
+   within `edge_jump` in depth. A dilated or misaligned mask spills onto the background behind
+   the silhouette as such a band (it would persist over frames and pass rule 5). A surface seen
+   at a grazing angle changes depth steadily from pixel to pixel and is kept: a rule that only
+   compared pixels up to `edge_window` apart dropped every pixel of a far cushion seen edge-on
+   (adjacent pixels 3 cm apart in depth, 6 cm at 2 px), so its box kept a third of the cushion.
 3. Voxel cloud: points are grouped into cubic voxels of the object's current voxel size
    (key = floor(p / voxel_size)). A voxel keeps its observation count, the sum of its points (its
    point is their mean) and the number of distinct frames that saw it.
@@ -24,7 +28,8 @@ Per frame (`integrate`):
    (a) it was seen in at least `min_frames` (2) distinct frames, (b) at least `min_neighbours` (1)
    of its 26 neighbour voxels are in the cloud, and (c) among the voxels passing (a) and (b), its
    26-connected component has at least `min_component_fraction` (0.5) of the voxels of the
-   largest component. Spurious mask pixels and blobs land on surfaces away from the object, at
+   largest component or at least `min_component_area` (0.02 m^2) of surface (voxels x voxel
+   size^2: a chair's seat seen apart from its back and legs, 0.077 m^2, is no stray). Spurious mask pixels and blobs land on surfaces away from the object, at
    new places in every frame: (a) rejects them, and (c) rejects the rare places where strays of
    two frames coincide, which are detached from the object and smaller than it (with 4 blobs of
    3-12 px per frame on the smoke scene a fraction of 0.2 let one seed in 15 through, 0.5 none).
@@ -45,18 +50,38 @@ from kernels.host.pointcloud import (NEIGHBOUR_OFFSETS, GrowthReport, ObjectBoxe
                                      accepted_voxels, check_object_frame, sort_cloud)
 
 
+EIGHT_NEIGHBOURS = tuple((dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != (0, 0))
+
+
 def behind_own_edge(depth: np.ndarray, instance: np.ndarray, window: int, jump: float) -> np.ndarray:
-    """[H, W] bool: a same-id pixel within `window` px has valid depth nearer by more than `jump`."""
+    """[H, W] bool: the band behind an object's own depth edge (rule 2 of the module docstring).
+
+    Seeds: pixels with an adjacent same-id pixel of valid depth nearer by more than `jump`. The band
+    then grows `window - 1` times by adjacent same-id pixels whose depth is within `jump` of a
+    band pixel's."""
     height, width = depth.shape
-    behind = np.zeros(depth.shape, bool)
-    padded_depth = np.pad(depth.astype(np.float64), window)
-    padded_ids = np.pad(instance, window, constant_values=-1)
-    for dv in range(-window, window + 1):
-        for du in range(-window, window + 1):
-            other = padded_depth[window + dv: window + dv + height, window + du: window + du + width]
-            same = padded_ids[window + dv: window + dv + height, window + du: window + du + width] == instance
-            behind |= same & (other > 0) & (other < depth.astype(np.float64) - jump)
-    return behind
+    if window <= 0:
+        return np.zeros(depth.shape, bool)
+    values = depth.astype(np.float64)
+    padded_depth = np.pad(values, 1)
+    padded_ids = np.pad(instance, 1, constant_values=-1)
+
+    def neighbour(padded: np.ndarray, dv: int, du: int) -> np.ndarray:
+        return padded[1 + dv: 1 + dv + height, 1 + du: 1 + du + width]
+
+    band = np.zeros(depth.shape, bool)
+    for dv, du in EIGHT_NEIGHBOURS:
+        other = neighbour(padded_depth, dv, du)
+        band |= (neighbour(padded_ids, dv, du) == instance) & (other > 0) & (other < values - jump)
+    for _ in range(window - 1):
+        padded_band = np.pad(band, 1)
+        grown = band.copy()
+        for dv, du in EIGHT_NEIGHBOURS:
+            other = neighbour(padded_depth, dv, du)
+            grown |= (neighbour(padded_band, dv, du) & (neighbour(padded_ids, dv, du) == instance)
+                      & (np.abs(other - values) <= jump))
+        band = grown
+    return band
 
 
 @dataclass
@@ -200,7 +225,7 @@ class ReferenceObjectClouds:
         obj.neighbours = _count_neighbours(keys)
 
     def _accepted(self, obj: _Object) -> np.ndarray:
-        return accepted_voxels(obj.keys, obj.frames, obj.neighbours, self.config)
+        return accepted_voxels(obj.keys, obj.frames, obj.neighbours, self.config, obj.voxel_size)
 
     def _update_box(self, obj: _Object) -> bool:
         accepted = self._accepted(obj)

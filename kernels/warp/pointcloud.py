@@ -28,6 +28,7 @@ from kernels.host.pointcloud import (
     ObjectCloudConfig,
     VoxelCloud,
     accepted_voxels,
+    min_component_voxels,
     check_object_frame,
     sort_cloud,
     sorted_neighbour_pairs,
@@ -129,6 +130,53 @@ def claim_entry(
 
 
 @wp.kernel
+def own_edge_seeds(
+    depth: wp.array2d(dtype=wp.float32),
+    instance: wp.array2d(dtype=wp.int32),
+    jump: wp.float64,
+    band: wp.array2d(dtype=wp.int32),
+):
+    """band[v, u] = 1 where an adjacent same-id pixel of valid depth is nearer by more than `jump`
+    (kernels.reference.pointcloud.behind_own_edge)."""
+    v, u = wp.tid()
+    z = wp.float64(depth[v, u])
+    marked = int(0)
+    for dv in range(-1, 2):
+        for du in range(-1, 2):
+            vv = v + dv
+            uu = u + du
+            if (dv != 0 or du != 0) and vv >= 0 and vv < depth.shape[0] and uu >= 0 and uu < depth.shape[1]:
+                if instance[vv, uu] == instance[v, u]:
+                    other = wp.float64(depth[vv, uu])
+                    if other > wp.float64(0.0) and other < z - jump:
+                        marked = 1
+    band[v, u] = marked
+
+
+@wp.kernel
+def own_edge_grow(
+    depth: wp.array2d(dtype=wp.float32),
+    instance: wp.array2d(dtype=wp.int32),
+    jump: wp.float64,
+    band_in: wp.array2d(dtype=wp.int32),
+    band_out: wp.array2d(dtype=wp.int32),
+):
+    """One growth step of the band: adjacent same-id pixels within `jump` in depth join it."""
+    v, u = wp.tid()
+    z = wp.float64(depth[v, u])
+    marked = band_in[v, u]
+    for dv in range(-1, 2):
+        for du in range(-1, 2):
+            vv = v + dv
+            uu = u + du
+            if (dv != 0 or du != 0) and vv >= 0 and vv < depth.shape[0] and uu >= 0 and uu < depth.shape[1]:
+                if band_in[vv, uu] != 0 and instance[vv, uu] == instance[v, u]:
+                    if wp.abs(wp.float64(depth[vv, uu]) - z) <= jump:
+                        marked = 1
+    band_out[v, u] = marked
+
+
+@wp.kernel
 def insert_pixels(
     depth: wp.array2d(dtype=wp.float32),
     instance: wp.array2d(dtype=wp.int32),
@@ -141,8 +189,7 @@ def insert_pixels(
     table_size: int,
     max_voxels: int,
     max_probes: int,
-    edge_window: int,
-    edge_jump: wp.float64,
+    behind_edge: wp.array2d(dtype=wp.int32),
     keys: wp.array(dtype=wp.int64),
     occupied: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
@@ -162,17 +209,8 @@ def insert_pixels(
     z = wp.float64(depth[v, u])
     if z <= wp.float64(0.0):
         return
-    height = depth.shape[0]
-    width = depth.shape[1]
-    for dv in range(-edge_window, edge_window + 1):
-        for du in range(-edge_window, edge_window + 1):
-            vv = v + dv
-            uu = u + du
-            if vv >= 0 and vv < height and uu >= 0 and uu < width:
-                if instance[vv, uu] == instance_id:
-                    other = wp.float64(depth[vv, uu])
-                    if other > wp.float64(0.0) and other < z - edge_jump:
-                        return
+    if behind_edge[v, u] != 0:
+        return
     point = backproject_pixel(u, v, z, intrinsics, rotation, translation)
     size = voxel_size[slot]
     fi = wp.floor(point[0] / size)
@@ -409,7 +447,7 @@ DENSE_LOOKUP_CELLS = 1 << 23
 def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray]:
     """`kernels.host.pointcloud.accepted_voxels` of several clouds at once.
 
-    parts: [(keys [N, 3] int64, frames [N], neighbours [N]), ...]. The candidates of every cloud
+    parts: [(keys [N, 3] int64, frames [N], neighbours [N], voxel size m), ...]. The candidates of every cloud
     are shifted apart (relative keys, then consecutive x ranges with a gap of 2 voxels) so no
     26-neighbourhood joins two clouds, labelled in one union-find, and compared with the largest
     component of their own cloud: the same flags as one reference call per cloud, with the numpy
@@ -417,9 +455,9 @@ def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray
     range.
     """
     candidates = [(frames >= config.min_frames) & (neighbours >= config.min_neighbours)
-                  for _, frames, neighbours in parts]
+                  for _, frames, neighbours, _ in parts]
     shifted, owner, start = [], [], 0
-    for index, ((keys, _, _), candidate) in enumerate(zip(parts, candidates)):
+    for index, ((keys, _, _, _), candidate) in enumerate(zip(parts, candidates)):
         keys = keys[candidate]
         if len(keys) == 0:
             continue
@@ -431,17 +469,19 @@ def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray
             break
         shifted.append(relative)
         owner.append(np.full(len(keys), index))
-    results = [np.zeros(len(keys), bool) for keys, _, _ in parts]
+    results = [np.zeros(len(keys), bool) for keys, _, _, _ in parts]
     if not shifted:
         return results
     shifted, owner = np.concatenate(shifted), np.concatenate(owner)
     if start >= KEY_OFFSET - 2 or shifted[:, 1:].max() >= KEY_OFFSET - 2 or config.min_component_fraction <= 0:
-        return [accepted_voxels(keys, frames, neighbours, config) for keys, frames, neighbours in parts]
+        return [accepted_voxels(keys, frames, neighbours, config, voxel_size)
+                for keys, frames, neighbours, voxel_size in parts]
     root = component_roots(shifted)
     sizes = np.bincount(root, minlength=len(root))[root]
     largest = np.zeros(len(parts), np.int64)
     np.maximum.at(largest, owner, sizes)
-    flags = sizes >= config.min_component_fraction * largest[owner]
+    min_voxels = np.array([min_component_voxels(config, voxel_size) for _, _, _, voxel_size in parts])
+    flags = (sizes >= config.min_component_fraction * largest[owner]) | (sizes >= min_voxels[owner])
     for index, candidate in enumerate(candidates):
         results[index][candidate] = flags[owner == index]
     return results
@@ -494,6 +534,7 @@ class ObjectClouds:
         self._scratch = None
         self._depth = None
         self._instance = None
+        self._band = None
         self._out_of_range = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._frame = 0
         self._epoch = 0
@@ -550,6 +591,21 @@ class ObjectClouds:
             self._instance.assign(instance)
         return self._depth, self._instance
 
+    def _behind_own_edge(self, depth: wp.array, instance: wp.array) -> wp.array:
+        """[H, W] int32, 1 on the band behind an object's own depth edge (rule 2 of the reference)."""
+        if self._band is None or self._band[0].shape != depth.shape:
+            self._band = [wp.zeros(depth.shape, dtype=wp.int32, device=self.device) for _ in range(2)]
+        band, spare = self._band
+        if self.config.edge_window <= 0:
+            band.zero_()
+            return band
+        jump = float(self.config.edge_jump)
+        wp.launch(own_edge_seeds, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, band])
+        for _ in range(self.config.edge_window - 1):
+            wp.launch(own_edge_grow, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, band, spare])
+            band, spare = spare, band
+        return band
+
     def _slot_list(self, slots) -> wp.array:
         return wp.array(np.asarray(slots, dtype=np.int32), dtype=wp.int32, device=self.device)
 
@@ -578,6 +634,7 @@ class ObjectClouds:
         active = np.zeros(self._slot_capacity, np.int32)
         active[slots] = 1
         depth_array, instance_array = self._frame_arrays(depth, instance)
+        behind_edge = self._behind_own_edge(depth_array, instance_array)
         rotation, translation = pose_arguments(pose)
         coarsened = np.zeros(self._slot_capacity, bool)
         pruned = np.zeros(self._slot_capacity, bool)
@@ -588,8 +645,7 @@ class ObjectClouds:
                 insert_pixels, dim=depth.shape, device=self.device,
                 inputs=[depth_array, instance_array, self.slot_of_id, self.active, self.voxel_size,
                         intrinsics_argument(camera), rotation, translation, self.table_size,
-                        self.config.max_voxels, self._max_probes, self.config.edge_window,
-                        float(self.config.edge_jump), self.keys, self.occupied, self.overflow,
+                        self.config.max_voxels, self._max_probes, behind_edge, self.keys, self.occupied, self.overflow,
                         self.pending, self.pending_sums, self._out_of_range],
             )
             if self._out_of_range.numpy()[0]:
@@ -773,8 +829,8 @@ class ObjectClouds:
             ijk = (np.stack([(keys >> (KEY_BITS * axis)) & mask for axis in range(3)], axis=1) - KEY_OFFSET)
             parts.append((int(slot), ijk.astype(np.int64), points, observations,
                           frames_all[part][used].astype(np.int64), neighbours_all[part][used].astype(np.int64)))
-        accepted = accepted_voxels_batched([(ijk, frames, neighbours) for _, ijk, _, _, frames, neighbours in parts],
-                                           self.config)
+        accepted = accepted_voxels_batched([(ijk, frames, neighbours, float(self._voxel_size[slot]))
+                                            for slot, ijk, _, _, frames, neighbours in parts], self.config)
         return [VoxelCloud(float(self._voxel_size[slot]), ijk, points, observations, frames, neighbours, flags)
                 for (slot, ijk, points, observations, frames, neighbours), flags in zip(parts, accepted)]
 
@@ -799,7 +855,7 @@ class ObjectClouds:
         mask = (1 << KEY_BITS) - 1
         ijk = np.stack([(keys >> (KEY_BITS * axis)) & mask for axis in range(3)], axis=1) - KEY_OFFSET
         ijk = ijk.astype(np.int64)
-        accepted = accepted_voxels(ijk, frames, neighbours, self.config)
+        accepted = accepted_voxels(ijk, frames, neighbours, self.config, float(self._voxel_size[slot]))
         return VoxelCloud(float(self._voxel_size[slot]), ijk, points, observations, frames, neighbours, accepted)
 
     def boxes(self) -> ObjectBoxes:

@@ -8,7 +8,7 @@ import pytest
 
 from kernels.host.boxes import grow_boxes
 from kernels.host.pointcloud import ObjectCloudConfig
-from kernels.reference.pointcloud import ReferenceObjectClouds
+from kernels.reference.pointcloud import ReferenceObjectClouds, behind_own_edge
 from kernels.warp.pointcloud import ObjectClouds
 from kernels.warp.runtime import device
 from tests.kernels.warp_scene import backends, load_mesh, load_smoke, mesh_distance
@@ -83,6 +83,37 @@ def test_matches_reference_on_random_frames(backend, config):
     if config.max_voxels == 64:
         assert coarsened > 0  # the bound was exercised
         assert all(len(clouds.cloud(i).keys) <= 64 for i in clouds.instance_ids)
+
+
+def spilled_band_on_a_grazing_plane():
+    """Object 5: a plane whose depth rises 3 cm per column (seen at a grazing angle), its mask
+    spilled 2 px onto a wall 1.4 m behind its right silhouette; a nearer object 6 below it."""
+    depth = np.full((20, 30), 3.0)
+    depth[:, :20] = 1.0 + 0.03 * np.arange(20)
+    instance = np.zeros((20, 30), np.int32)
+    instance[:, :22] = 5
+    depth[15:, :10] = 0.5
+    instance[15:, :10] = 6
+    return depth.astype(np.float32), instance
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_own_edge_band_drops_a_spilled_mask_and_keeps_a_grazing_surface(backend):
+    import warp as wp
+
+    depth, instance = spilled_band_on_a_grazing_plane()
+    band = behind_own_edge(depth, instance, window=2, jump=0.05)
+    assert not band[:, :20].any()  # pixels 2 apart differ by 6 cm: a slope, not an edge
+    assert band[:, 20:22].all()  # the spill: an edge, then a step within 5 cm
+    assert not band[15:, :10].any() and not band[:15, 22:].any()  # another id's edge, the background
+    only_seeds = behind_own_edge(depth, instance, window=1, jump=0.05)
+    assert only_seeds[:, 20].all() and not only_seeds[:, 21].any()
+    assert not behind_own_edge(depth, instance, window=0, jump=0.05).any()
+    for window in (0, 1, 2, 3):
+        clouds = ObjectClouds(ObjectCloudConfig(edge_window=window), device=device(backend))
+        ours = clouds._behind_own_edge(wp.array(depth, dtype=wp.float32, device=clouds.device),
+                                       wp.array(instance, dtype=wp.int32, device=clouds.device)).numpy()
+        np.testing.assert_array_equal(ours != 0, behind_own_edge(depth, instance, window, 0.05))
 
 
 @pytest.mark.parametrize("backend", backends())
@@ -288,14 +319,38 @@ def test_batched_acceptance_matches_one_reference_call_per_cloud(dense, monkeypa
         monkeypatch.setattr(pointcloud, "DENSE_LOOKUP_CELLS", 0)
     rng = np.random.default_rng(5)
     config = ObjectCloudConfig()
-    parts = [(np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))]
-    for _ in range(12):
+    parts = [(np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 0.01)]
+    for index in range(12):
         # a main blob, a smaller detached one and scattered voxels, at a random place
         blobs = [rng.integers(0, 6, (rng.integers(20, 120), 3)), rng.integers(0, 3, (rng.integers(1, 20), 3)) + 9,
                  rng.integers(-30, 30, (rng.integers(0, 10), 3))]
         keys = np.unique(np.concatenate(blobs), axis=0) + rng.integers(-500, 500, 3)
-        parts.append((keys.astype(np.int64), rng.integers(1, 4, len(keys)), rng.integers(0, 3, len(keys))))
+        # coarsened clouds (0.08 m voxels): 4 voxels hold the 0.02 m^2 that admit any component
+        voxel_size = (0.01, 0.08)[index % 2]
+        parts.append((keys.astype(np.int64), rng.integers(1, 4, len(keys)), rng.integers(0, 3, len(keys)), voxel_size))
     got = pointcloud.accepted_voxels_batched(parts, config)
-    for (keys, frames, neighbours), flags in zip(parts, got):
-        np.testing.assert_array_equal(flags, accepted_voxels(keys, frames, neighbours, config))
+    for (keys, frames, neighbours, voxel_size), flags in zip(parts, got):
+        np.testing.assert_array_equal(flags, accepted_voxels(keys, frames, neighbours, config, voxel_size))
     assert sum(flags.sum() for flags in got) > 100
+    fraction_only = dataclasses.replace(config, min_component_area=0.0)
+    admitted_by_area = sum(int((flags & ~accepted_voxels(keys, frames, neighbours, fraction_only, voxel_size)).sum())
+                           for (keys, frames, neighbours, voxel_size), flags in zip(parts, got))
+    assert admitted_by_area > 0  # the area rule acted on some detached component
+
+
+def test_a_large_detached_part_reaches_the_box_and_strays_do_not():
+    """Rule (c): a detached part with 0.02 m^2 of surface is accepted whatever its share of the
+    largest component; a small detached cluster is not."""
+    from kernels.host.pointcloud import accepted_voxels
+
+    body = np.stack(np.meshgrid(np.arange(30), np.arange(30), [0], indexing="ij"), -1).reshape(-1, 3)  # 900 voxels
+    seat = body[:250] + [0, 0, 40]  # 250 voxels = 0.025 m^2 at 1 cm, 28 % of the body
+    stray = body[:40] + [0, 0, 80]  # 40 voxels = 0.004 m^2
+    keys = np.concatenate([body, seat, stray]).astype(np.int64)
+    frames, neighbours = np.full(len(keys), 3), np.full(len(keys), 5)
+    flags = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(), 0.01)
+    assert flags[:1150].all() and not flags[1150:].any()
+    fraction_only = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(min_component_area=0.0), 0.01)
+    assert fraction_only[:900].all() and not fraction_only[900:].any()
+    coarse = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(), 0.04)  # 40 voxels hold 0.064 m^2
+    assert coarse.all()
