@@ -130,17 +130,23 @@ def claim_entry(
 
 
 @wp.kernel
-def own_edge_seeds(
+def own_edge_band(
     depth: wp.array2d(dtype=wp.float32),
     instance: wp.array2d(dtype=wp.int32),
     jump: wp.float64,
-    band: wp.array2d(dtype=wp.int32),
+    seeds: int,
+    band_in: wp.array2d(dtype=wp.int32),
+    band_out: wp.array2d(dtype=wp.int32),
 ):
-    """band[v, u] = 1 where an adjacent same-id pixel of valid depth is nearer by more than `jump`
-    (kernels.reference.pointcloud.behind_own_edge)."""
+    """The band behind an object's own depth edge (kernels.reference.pointcloud.behind_own_edge).
+    seeds != 0: band_out = pixels with an adjacent same-id pixel of valid depth nearer by more than
+    `jump` (band_in unread); else one growth step: band_in plus the adjacent same-id pixels within
+    `jump` in depth of a band_in pixel."""
     v, u = wp.tid()
     z = wp.float64(depth[v, u])
     marked = int(0)
+    if seeds == 0:
+        marked = band_in[v, u]
     for dv in range(-1, 2):
         for du in range(-1, 2):
             vv = v + dv
@@ -148,30 +154,10 @@ def own_edge_seeds(
             if (dv != 0 or du != 0) and vv >= 0 and vv < depth.shape[0] and uu >= 0 and uu < depth.shape[1]:
                 if instance[vv, uu] == instance[v, u]:
                     other = wp.float64(depth[vv, uu])
-                    if other > wp.float64(0.0) and other < z - jump:
-                        marked = 1
-    band[v, u] = marked
-
-
-@wp.kernel
-def own_edge_grow(
-    depth: wp.array2d(dtype=wp.float32),
-    instance: wp.array2d(dtype=wp.int32),
-    jump: wp.float64,
-    band_in: wp.array2d(dtype=wp.int32),
-    band_out: wp.array2d(dtype=wp.int32),
-):
-    """One growth step of the band: adjacent same-id pixels within `jump` in depth join it."""
-    v, u = wp.tid()
-    z = wp.float64(depth[v, u])
-    marked = band_in[v, u]
-    for dv in range(-1, 2):
-        for du in range(-1, 2):
-            vv = v + dv
-            uu = u + du
-            if (dv != 0 or du != 0) and vv >= 0 and vv < depth.shape[0] and uu >= 0 and uu < depth.shape[1]:
-                if band_in[vv, uu] != 0 and instance[vv, uu] == instance[v, u]:
-                    if wp.abs(wp.float64(depth[vv, uu]) - z) <= jump:
+                    if seeds != 0:
+                        if other > wp.float64(0.0) and other < z - jump:
+                            marked = 1
+                    elif band_in[vv, uu] != 0 and wp.abs(other - z) <= jump:
                         marked = 1
     band_out[v, u] = marked
 
@@ -600,9 +586,9 @@ class ObjectClouds:
             band.zero_()
             return band
         jump = float(self.config.edge_jump)
-        wp.launch(own_edge_seeds, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, band])
+        wp.launch(own_edge_band, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, 1, spare, band])
         for _ in range(self.config.edge_window - 1):
-            wp.launch(own_edge_grow, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, band, spare])
+            wp.launch(own_edge_band, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, 0, band, spare])
             band, spare = spare, band
         return band
 
