@@ -139,6 +139,10 @@ class OptimConfig:
     """'need': most steps one object takes per frame (0: twice steps_per_frame)."""
     need_young_steps: int = 50
     """'need': an object with fewer steps than this so far comes first."""
+    finish_min_steps: int = 100
+    """When the stream ends, every object with fewer optimisation steps than this trains up to it
+    (on its keyframes, in one launch per size class a step) before the final meshes (0 = off, the
+    paper): an object created in the last frames is not meshed half-trained."""
 
     def adamw(self):
         """These settings as the AdamW kernel's hyper-parameters (one weight decay for both groups)."""
@@ -555,6 +559,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper-faithful": {
         "meshing": {"clip_region": "cube", "min_component_area_frac": 0.0, "carve_free_space": False},
         "model": {"larger_base_resolutions": []},
+        "optim": {"finish_min_steps": 0},
     },
 }
 
@@ -735,6 +740,8 @@ def validate(config: MapperConfig) -> None:
         raise ConfigError(f"priors.retry_pixel_factor: must exceed 1, got {priors.retry_pixel_factor}")
     if not 0.0 <= priors.synthesis_fraction < 1.0:
         raise ConfigError(f"priors.synthesis_fraction: must be in [0, 1), got {priors.synthesis_fraction}")
+    if config.optim.finish_min_steps < 0:
+        raise ConfigError(f"optim.finish_min_steps: must be at least 0, got {config.optim.finish_min_steps}")
     if not config.objects.cloud_min_component_area_m2 >= 0:
         raise ConfigError(f"objects.cloud_min_component_area_m2: must be at least 0, got "
                           f"{config.objects.cloud_min_component_area_m2}")

@@ -333,6 +333,31 @@ class Mapper:
         return StepReport(frame_index, timings, losses, created, grew, skipped, matches,
                           self._messages(matches, skipped))
 
+    def finish(self) -> dict:
+        """End of the stream: objects with fewer than optim.finish_min_steps steps train up to it
+        (their keyframes as in the last frame, the background not), so an object created in the
+        last frames is not meshed half-trained. Returns {instance id: steps added}. Deterministic
+        (the draws follow the step counter), and a no-op once every object has the steps, so a
+        resumed run finishes like an uninterrupted one."""
+        target = self.config.optim.finish_min_steps
+        added: dict[int, int] = {}
+        if target <= 0 or self.frames_seen == 0:
+            return added
+        frame_index = self.frames_seen - 1
+        step = self.config.optim.steps_per_frame  # past the frame's steps: the background is not stepped
+        while True:
+            young = sorted((record for record in self.records.values() if record.trained_steps < target),
+                           key=lambda record: (record.size_class, record.slot))
+            if not young:
+                break
+            self._optimise(frame_index, step, young, read_losses=False)
+            self.step_count += 1
+            step += 1
+            for record in young:
+                added[record.instance_id] = added.get(record.instance_id, 0) + 1
+        sync()
+        return added
+
     def _messages(self, matches: list, skipped: dict) -> list[str]:
         """Log lines of a frame: every prior attempt; each too-small instance once per run (process)."""
         lines = []

@@ -217,6 +217,13 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
             done = index + 1 - start_frame
             bar.update(task, completed=index + 1, rate=done / max(time.perf_counter() - run_start, 1e-9))
 
+    finish_start = time.perf_counter()
+    finished = mapper.finish() if hasattr(mapper, "finish") else {}
+    finish_ms = (time.perf_counter() - finish_start) * 1e3
+    if finished:
+        log(f"end of stream: {len(finished)} object(s) trained up to optim.finish_min_steps "
+            f"({sum(finished.values())} object steps, {finish_ms / 1e3:.1f} s): "
+            + ", ".join(f"{instance_id} +{steps}" for instance_id, steps in sorted(finished.items())))
     mesh_start = time.perf_counter()
     meshes = _write_meshes(out_dir, mapper, backend.warp_device)
     final_meshing_ms = (time.perf_counter() - mesh_start) * 1e3
@@ -231,6 +238,7 @@ def _run(info, sequence, out_dir: Path, config: MapperConfig, resolved: dict, ba
     for name, content in reports.items():
         write_json(out_dir / name, content)
     timings = {"per_frame": per_frame, "mean": _summary(per_frame), "final_meshing_ms": final_meshing_ms,
+               "finish_ms": finish_ms, "finish_steps": {str(k): v for k, v in sorted(finished.items())},
                "frames": total, "method": method, "backend": config.backend}
     write_json(out_dir / "timings.json", timings)
     # Both made from the run folder's own files.

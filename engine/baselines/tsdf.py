@@ -195,6 +195,9 @@ class TSDFObjectMapper:
                 for row, (instance_id, (low, high)) in enumerate(sorted(self.object_boxes.items()))
                 if instance_id in self.volumes]
 
+    def finish(self) -> dict:
+        return {}  # fused frame by frame: nothing is left to do at the end
+
     def report(self) -> dict:
         return {}
 

@@ -7,6 +7,7 @@ method it runs, only what the method can do (`Capabilities`).
     method = create_method(name, config, sequence, warp_device)
     for frame in sequence:
         report = method.step(frame)          # StepReport: timings, losses, events, log lines
+    method.finish()                         # optional: end-of-stream work, {instance id: steps added}
     method.meshes(warp_device)              # {instance id: mesh or None}
     method.background_mesh(warp_device)     # mesh or None
     method.object_records()                 # the modelled objects' boxes (the viewer draws them)
@@ -90,6 +91,11 @@ class Method(Protocol):
 
     def step(self, frame) -> StepReport:
         """Take one `engine.datasets.Frame` into the reconstruction."""
+
+    def finish(self) -> dict:
+        """The stream has ended: work the method does before its final meshes; returns
+        {instance id: optimisation steps added} ({} for a method with nothing to do). Optional: the
+        run skips a method without it."""
 
     def meshes(self, warp_device: str = "cpu") -> dict:
         """instance id -> coloured world-frame mesh (None, or left out, where none holds a surface yet)."""

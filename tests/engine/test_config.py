@@ -74,6 +74,8 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"meshing": {"clip_region": "sphere"}}, r"meshing.clip_region: must be one of cube, box, observed"),
     ({"meshing": {"min_component_area_frac": -0.1}}, r"meshing.min_component_area_frac: must be in \[0, 1\]"),
     ({"meshing": {"clip_margin_m": -0.01}}, r"meshing.clip_margin_m: must be at least 0"),
+    ({"optim": {"finish_min_steps": -1}}, r"optim.finish_min_steps: must be at least 0"),
+    ({"objects": {"cloud_min_component_area_m2": -1}}, r"objects.cloud_min_component_area_m2: must be at least 0"),
 ])
 def test_new_sections_are_validated(overrides, message):
     with pytest.raises(ConfigError, match=message):
@@ -86,9 +88,11 @@ def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
     assert (faithful.meshing.clip_region, faithful.meshing.min_component_area_frac) == ("cube", 0.0)
     assert default.meshing.carve_free_space and not faithful.meshing.carve_free_space
     assert (default.model.larger_base_resolutions, faithful.model.larger_base_resolutions) == ((32, 48), ())
+    assert (default.optim.finish_min_steps, faithful.optim.finish_min_steps) == (100, 0)
     # Everything else is the fast preset's.
     assert dataclasses.replace(faithful, meshing=default.meshing,
-                               model=dataclasses.replace(faithful.model, larger_base_resolutions=(32, 48))) == default
+                               model=dataclasses.replace(faithful.model, larger_base_resolutions=(32, 48)),
+                               optim=dataclasses.replace(faithful.optim, finish_min_steps=100)) == default
     with pytest.raises(ConfigError, match="unknown preset 'fats'"):
         load_config(preset="fast+fats")
 

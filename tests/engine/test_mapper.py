@@ -324,6 +324,36 @@ def _occupancy(mapper, record, points):
 
 
 @pytest.mark.xdist_group("mapper-converged-mug")
+def test_finish_trains_objects_short_of_finish_min_steps_and_no_other(converged_mug):
+    """End of the stream: an object with fewer than optim.finish_min_steps steps (as one created in
+    the last frames) trains up to it; the other objects and the background are left as they are;
+    a second call adds nothing."""
+    mapper, sequence, reports = _restored(converged_mug)
+    target = mapper.config.optim.finish_min_steps
+    assert target > 0 and all(record.trained_steps >= target for record in mapper.records.values())
+    assert mapper.finish() == {}
+    young, other = mapper.records[2], next(r for i, r in mapper.records.items() if i != 2)
+    young.trained_steps = target - 3
+    other_steps, steps_before = other.trained_steps, mapper.step_count
+    background_steps = mapper.background_record.trained_steps
+
+    def occupancy(record):
+        group = mapper.group_of(record)
+        points = (record.lower + record.upper) / 2 + np.linspace(-0.02, 0.02, 9)[:, None]
+        return np.asarray(group.kernels.query_points(group.models, points, record.slot, points_are_world=True,
+                                                     with_color=False)[0])
+
+    young_before, other_before = occupancy(young), occupancy(other)
+    assert mapper.finish() == {2: 3}
+    assert young.trained_steps == target and other.trained_steps == other_steps
+    assert mapper.step_count == steps_before + 3
+    assert mapper.background_record.trained_steps == background_steps
+    assert not np.allclose(occupancy(young), young_before), "the young object was trained"
+    np.testing.assert_array_equal(occupancy(other), other_before)
+    assert mapper.finish() == {}
+
+
+@pytest.mark.xdist_group("mapper-converged-mug")
 def test_a_size_class_change_keeps_the_surface(converged_mug):
     """The trained mug moved to the largest size class (grids resampled at 3x the vertices per side,
     MLPs kept) renders at the same depth and has the same occupancy at fixed points."""
