@@ -80,7 +80,9 @@ def test_objects_json_lists_every_object_with_its_mesh(full_run, smoke_scene):
     assert {row["instance_id"] for row in report["objects"]} == gt_ids
     for row in report["objects"]:
         assert row["status"] == "mesh" and row["faces"] == len(result.meshes[row["instance_id"]].faces)
-        assert 0 < row["trained_steps"] <= FRAMES * SMALL["optim"]["steps_per_frame"]
+        # steps of the frames, then up to optim.finish_min_steps when the stream ends
+        finish_steps = load_config(SMALL).optim.finish_min_steps
+        assert finish_steps <= row["trained_steps"] <= max(FRAMES * SMALL["optim"]["steps_per_frame"], finish_steps)
         assert row["sighting"]["frames_over_threshold"] > 0
     assert report["without_mesh"] == [] and report["frames"] == FRAMES
 

@@ -160,7 +160,9 @@ def second_trajectory_runs(smoke_scene, mesh_library, tmp_path_factory):
     evaluation = EvaluationConfig(object_density_per_m2=2e4, evaluate_scene=False)
     results = {}
     for name, library in (("scratch", None), ("priors", mesh_library)):
-        config = load_config(preset="fast", background={"enabled": False})
+        # Both arms learn from the same 30 frames only: end-of-stream steps (optim.finish_min_steps,
+        # 40 more per object here) are not what this comparison is about, and its bounds predate them.
+        config = load_config(preset="fast", background={"enabled": False}, optim={"finish_min_steps": 0})
         if library is not None:
             # 6 synthetic views an object, not 12: rendering them was a third of the run
             config.priors.library, config.priors.synthesis_views = str(library), 6
