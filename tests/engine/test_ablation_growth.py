@@ -60,7 +60,8 @@ CAMERA = Intrinsics(fx=240.0, fy=240.0, cx=79.5, cy=59.5, width=160, height=120)
 VIEW_CHANGE = 10  # frames 0..9 see ~60 % of the bar, frames 10.. the whole bar
 FRAMES = 16
 TINY = {"sampling": {"rays_per_object": 384, "keyframes_per_step": 2}, "keyframes": {"object_interval": 4},
-        "optim": {"steps_per_frame": 10, "grid_lr": 0.02, "mlp_lr": 0.002}, "background": {"enabled": False},
+        "optim": {"steps_per_frame": 10, "grid_lr": 0.02, "mlp_lr": 0.002, "finish_min_steps": 0},
+        "background": {"enabled": False},
         "meshing": {"voxel_size_m": 0.008}, "checkpoint": {"every_n_frames": 0}}
 
 

@@ -22,7 +22,8 @@ FRAMES, WIDTH, HEIGHT = 6, 160, 120
 # --preset fast with fewer rays and coarser meshes: the test checks resumption, not quality. One size
 # class: each worker process (three, with the retry) compiles one kernel set instead of three.
 TINY = {"sampling": {"rays_per_object": 256}, "background": {"rays": 256}, "meshing": {"voxel_size_m": 0.02},
-        "model": {"larger_base_resolutions": []}}
+        "model": {"larger_base_resolutions": []},
+        "optim": {"finish_min_steps": 0}}  # no end-of-stream steps: 6 frames would take ~90 more per object
 
 
 def _manifest(tmp_path, **changes) -> dict:

@@ -7,7 +7,7 @@ from engine.benchmarks import quality, scene_data
 
 pytestmark = pytest.mark.slow  # end to end: whole runs, library builds or CLI processes
 
-TINY = {"sampling": {"rays_per_object": 256, "keyframes_per_step": 2}, "optim": {"steps_per_frame": 2},
+TINY = {"sampling": {"rays_per_object": 256, "keyframes_per_step": 2}, "optim": {"steps_per_frame": 2, "finish_min_steps": 0},
         "background": {"rays": 256}, "meshing": {"voxel_size_m": 0.02}, "checkpoint": {"every_n_frames": 0}}
 FRAMES, WIDTH, HEIGHT = 6, 160, 120
 

@@ -147,7 +147,8 @@ def test_reconstruct_feeds_the_recorder_every_frame(smoke_scene, tmp_path):
     from engine.run import reconstruct
     from test_mapper import SMALL
 
-    config = load_config({**SMALL, "meshing": {"voxel_size_m": 0.01, "every_n_frames": 3}})
+    config = load_config({**SMALL, "meshing": {"voxel_size_m": 0.01, "every_n_frames": 3}},
+                         optim={"finish_min_steps": 0})  # the recorder's frames are under test
     recorder = RerunRecorder(record=tmp_path / "run.rrd")
     try:
         reconstruct(smoke_scene / "seq0", tmp_path / "run", config=config, frames=FRAMES, progress=False,
