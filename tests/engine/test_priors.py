@@ -234,7 +234,9 @@ def test_a_run_with_priors_resumes_like_an_uninterrupted_one(smoke_scene, mesh_l
     # compared) and 3 synthetic views an object instead of 12 (rendering them was most of the run's time);
     # each step still draws 2 of the 3 at random, a draw the resumed run must repeat.
     config = {"sampling": {"rays_per_object": 512, "keyframes_per_step": 4}, "keyframes": {"object_interval": 3},
-              "optim": {"steps_per_frame": 2, "grid_lr": 0.02, "mlp_lr": 0.002}, "background": {"enabled": False},
+              # no end-of-stream steps: the mapper's resume test covers them
+              "optim": {"steps_per_frame": 2, "grid_lr": 0.02, "mlp_lr": 0.002, "finish_min_steps": 0},
+              "background": {"enabled": False},
               "checkpoint": {"every_n_frames": 4}, "meshing": {"voxel_size_m": 0.01},
               "priors": {"library": str(mesh_library), "mode": "gt", "synthesis_views": 3}}
     frames = 9
