@@ -28,6 +28,8 @@ ENCODINGS = ("grid", "frequency")
 """Point encodings of a model: multi-resolution dense grids, or sin/cos positional encoding."""
 FREQUENCY_FRAME_SIZE = 12
 """Scalars of a frequency model's encoding frame [M | c] (3x4), stored as its "grid" row."""
+RENDERED_DEPTHS = ("midpoint", "sample")
+"""Where a sample's compositing weight sits in the rendered depth (`ModelSpec.rendered_depth`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,10 +53,19 @@ class ModelSpec:
     encoding of the point; `frequencies` applies, the grid_* fields are ignored)."""
     frequencies: int = 6
     """Frequency encoding only: octaves 2^0 .. 2^(frequencies-1) of pi (vMAP: 2^0 .. 2^5)."""
+    rendered_depth: str = "sample"
+    """The depth a sample's weight w_s stands for in D = sum w_s d_s (and in V): 'sample' (the
+    paper) d_s = t_s; 'midpoint' d_s = (t_{s-1} + t_s) / 2 (d_0 = t_0; a render's uniform samples:
+    the near face of the sample's cell). Occupancy that steps from 0 to 1 between two samples ends
+    the ray at the second, so with 'sample' D overshoots the step by the distance to the next
+    sample, and training moves the surface towards the camera by about that much; the midpoint is
+    unbiased for samples spread evenly about the step."""
 
     def __post_init__(self):
         if self.encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {ENCODINGS}, got {self.encoding!r}")
+        if self.rendered_depth not in RENDERED_DEPTHS:
+            raise ValueError(f"rendered_depth must be one of {RENDERED_DEPTHS}, got {self.rendered_depth!r}")
         if self.encoding == "frequency" and int(self.frequencies) < 1:
             raise ValueError(f"frequencies must be >= 1, got {self.frequencies}")
 

@@ -1,14 +1,27 @@
 """Float64 reference of occupancy volume rendering (paper supplementary, "Volume rendering details").
 
-w_i = o_i prod_{j<i} (1 - o_j);  C = sum w c,  D = sum w t,  M = sum w,  V = sum w (t - D)^2.
+w_i = o_i prod_{j<i} (1 - o_j);  C = sum w c,  D = sum w d,  M = sum w,  V = sum w (d - D)^2, with d the
+depth each sample's weight stands for (`sample_depths`: t itself, the paper, or the midpoint of t and
+the previous sample).
 """
 from __future__ import annotations
 
 import numpy as np
 
 
+def sample_depths(t: np.ndarray, rendered_depth: str) -> np.ndarray:
+    """d [R,S] of training samples t [R,S] (sorted along each ray) for `ModelSpec.rendered_depth`:
+    'sample' d = t; 'midpoint' d_0 = t_0, d_s = (t_{s-1} + t_s) / 2."""
+    if rendered_depth == "sample":
+        return t
+    if rendered_depth != "midpoint":
+        raise ValueError(f"rendered_depth must be 'midpoint' or 'sample', got {rendered_depth!r}")
+    return np.concatenate([t[:, :1], 0.5 * (t[:, :-1] + t[:, 1:])], axis=1)
+
+
 def composite(occupancy: np.ndarray, rgb: np.ndarray, t: np.ndarray):
-    """(C [R,3], D [R], M [R], V [R], w [R,S]) from occupancy [R,S], rgb [R,S,3], depths t [R,S]."""
+    """(C [R,3], D [R], M [R], V [R], w [R,S]) from occupancy [R,S], rgb [R,S,3] and the depth each
+    sample's weight stands for, t [R,S] (`sample_depths`)."""
     transmittance = np.cumprod(np.concatenate([np.ones_like(occupancy[:, :1]), 1.0 - occupancy[:, :-1]], axis=1),
                                axis=1)
     weights = occupancy * transmittance
@@ -20,7 +33,8 @@ def composite(occupancy: np.ndarray, rgb: np.ndarray, t: np.ndarray):
 
 
 def composite_backward(occupancy, rgb, t, d_color, d_depth, d_mask):
-    """(d_occupancy [R,S], d_rgb [R,S,3]) for gradients of C, D, M (V is not differentiated).
+    """(d_occupancy [R,S], d_rgb [R,S,3]) for gradients of C, D, M (V is not differentiated); t as
+    in `composite`.
 
     dL/do_i = T_i (g_i - A_{i+1}), g_i = dL/dw_i, A_i = g_i o_i + (1 - o_i) A_{i+1}: no division by 1 - o.
     """
@@ -57,3 +71,15 @@ def box_interval(origin_cube: np.ndarray, direction_cube: np.ndarray, lower=0.0,
 def uniform_samples(t_near: np.ndarray, t_far: np.ndarray, n: int) -> np.ndarray:
     """n midpoints of equal sub-intervals of [t_near, t_far] per ray ([R, n]); no sample sits on a face."""
     return t_near[:, None] + (np.arange(n) + 0.5)[None, :] / n * (t_far - t_near)[:, None]
+
+
+def uniform_sample_depths(t_near: np.ndarray, t_far: np.ndarray, n: int, rendered_depth: str) -> np.ndarray:
+    """d [R, n] of `uniform_samples(t_near, t_far, n)` for `ModelSpec.rendered_depth`: 'sample' the
+    samples; 'midpoint' the near face of each sample's cell (the samples' midpoints, with the first
+    cell's near face for the first)."""
+    t = uniform_samples(t_near, t_far, n)
+    if rendered_depth == "sample":
+        return t
+    if rendered_depth != "midpoint":
+        raise ValueError(f"rendered_depth must be 'midpoint' or 'sample', got {rendered_depth!r}")
+    return t - 0.5 * ((t_far - t_near) / n)[:, None]

@@ -57,7 +57,8 @@ def training_step(spec: ModelSpec, params: dict, slots: np.ndarray, rays: dict, 
         occupancy, rgb, (inside, geometry_inputs, color_inputs) = field(spec, params, k, x_cube, with_cache=True)
         o = occupancy.reshape(num_rays, num_samples)
         c = rgb.reshape(num_rays, num_samples, 3)
-        color, depth, mask, variance, _ = rendering.composite(o, c, t)
+        d = rendering.sample_depths(t, spec.rendered_depth)
+        color, depth, mask, variance, _ = rendering.composite(o, c, d)
         for name, value in zip(("rgb", "depth", "mask", "variance"), (color, depth, mask, variance)):
             rendered[name][b] = value
         weight = np.asarray(rays["ray_weight"][b], dtype=np.float64)
@@ -69,7 +70,7 @@ def training_step(spec: ModelSpec, params: dict, slots: np.ndarray, rays: dict, 
         if not with_gradients or weight.sum() <= 0.0:
             continue
         scale = weight / weight.sum()
-        d_o, d_c = rendering.composite_backward(o, c, t, d_color * scale[:, None], d_depth * scale, d_mask * scale)
+        d_o, d_c = rendering.composite_backward(o, c, d, d_color * scale[:, None], d_depth * scale, d_mask * scale)
         d_o = np.where(inside, d_o.ravel(), 0.0)
         d_c = np.where(inside[:, None], d_c.reshape(-1, 3), 0.0)
         occupancy_mlp, _ = mlp.forward(params["mlp_geometry"][k], spec.geometry_widths, geometry_inputs[0])
@@ -102,13 +103,15 @@ def render(spec: ModelSpec, params: dict, slots: np.ndarray, ray_origin: np.ndar
         box = np.array([0, 0, 0, 1, 1, 1], np.float64) if box_cube is None else np.asarray(box_cube[b], np.float64)
         t_near, t_far, hit = rendering.box_interval(origin_cube, dir_cube, box[:3], box[3:])
         # a missed ray's interval may be infinite; it is sampled at t = 0 with zero occupancy
-        t = rendering.uniform_samples(np.where(hit, t_near, 0.0), np.where(hit, t_far, 0.0), num_samples)
+        t_near, t_far = np.where(hit, t_near, 0.0), np.where(hit, t_far, 0.0)
+        t = rendering.uniform_samples(t_near, t_far, num_samples)
+        d = rendering.uniform_sample_depths(t_near, t_far, num_samples, spec.rendered_depth)
         x_cube = origin_cube[:, None, :] + t[:, :, None] * dir_cube[:, None, :]
         x_cube = np.where(hit[:, None, None], x_cube, 0.5)
         occupancy, rgb = field(spec, params, k, x_cube.reshape(-1, 3))
         occupancy = np.where(np.repeat(hit, num_samples), occupancy, 0.0)
         color, depth, mask, _, _ = rendering.composite(occupancy.reshape(num_rays, num_samples),
-                                                       rgb.reshape(num_rays, num_samples, 3), t)
+                                                       rgb.reshape(num_rays, num_samples, 3), d)
         rgb_out[b], depth_out[b], mask_out[b] = color, depth, mask
     return rgb_out, depth_out, mask_out
 

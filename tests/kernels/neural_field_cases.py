@@ -7,6 +7,7 @@ cores). `build_kernels` caches every kernel set for the whole process, and each 
 depends on, so tests share compiles by using these specs and option sets: every distinct
 (spec, dtype, options) compiles once per session. Add an option set only for an option whose code
 a test must exercise."""
+import dataclasses
 import os
 
 import numpy as np
@@ -25,6 +26,8 @@ from kernels.taichi.field import as_ndarray  # noqa: E402
 
 SPEC = ModelSpec()
 """The paper's object model (also the mapper's: engine tests share its compiles)."""
+MIDPOINT_SPEC = dataclasses.replace(SPEC, rendered_depth="midpoint")
+"""The paper's model with each sample's weight at the midpoint depth (model.rendered_depth)."""
 FREQUENCY_SPEC = ModelSpec(encoding="frequency", frequencies=3, geometry_hidden=(16, 16), color_hidden=(12,))
 """Small frequency model with every code path of the MLP loops: fan-in 21 (> 4, runtime loop),
 hidden widths divisible by the 4-output block, and a colour MLP of one hidden layer."""

@@ -5,15 +5,15 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from neural_field_cases import (CONFIG, FUSED_VARIANT, GRAD_ORDER, PARAM_ORDER, SPEC, STAGED_VARIANT, make_case,
-                                relative_error, rounded, run_train_step, upload)
+from neural_field_cases import (CONFIG, FUSED_VARIANT, GRAD_ORDER, MIDPOINT_SPEC, PARAM_ORDER, SPEC, STAGED_VARIANT,
+                                make_case, relative_error, rounded, run_train_step, upload)
 from kernels.reference import encoding, training
 from kernels.spec import mlp_layer_offsets
 from kernels.taichi.field import as_ndarray, build_kernels
 
 
-def total_loss(params, slots, rays, frozen_sigma):
-    terms, _, _ = training.training_step(SPEC, params, slots, rays, CONFIG, with_gradients=False,
+def total_loss(params, slots, rays, frozen_sigma, spec=SPEC):
+    terms, _, _ = training.training_step(spec, params, slots, rays, CONFIG, with_gradients=False,
                                          frozen_sigma=frozen_sigma)
     return terms[:, 3].sum()
 
@@ -32,9 +32,10 @@ def probe_indices(group: str, analytic_row: np.ndarray, rng) -> list[int]:
     return list(top) + list(rng.integers(0, SPEC.grid_size, size=4))
 
 
-def test_reference_gradients_match_central_differences():
+@pytest.mark.parametrize("spec", [pytest.param(SPEC, id="sample-depths"), pytest.param(MIDPOINT_SPEC, id="midpoint-depths")])
+def test_reference_gradients_match_central_differences(spec):
     params, slots, rays = make_case(seed=11, capacity=2, slots=[1, 0], rays=10)
-    _, rendered, analytic = training.training_step(SPEC, params, slots, rays, CONFIG)
+    _, rendered, analytic = training.training_step(spec, params, slots, rays, CONFIG)
     frozen_sigma = rendered["sigma"]
     rng = np.random.default_rng(12)
     step = 1e-6
@@ -56,8 +57,8 @@ def test_reference_gradients_match_central_differences():
                 minus = {name: value.copy() for name, value in params.items()}
                 plus[group][row, index] += step
                 minus[group][row, index] -= step
-                numeric = (total_loss(plus, slots, rays, frozen_sigma)
-                           - total_loss(minus, slots, rays, frozen_sigma)) / (2 * step)
+                numeric = (total_loss(plus, slots, rays, frozen_sigma, spec)
+                           - total_loss(minus, slots, rays, frozen_sigma, spec)) / (2 * step)
                 scale = np.max(np.abs(analytic[group][row])) + 1e-12
                 assert abs(numeric - analytic[group][row, index]) < 1e-5 * scale + 1e-8, (group, row, index)
     assert checked_face_vertex  # vertices reached only by samples on box faces were probed

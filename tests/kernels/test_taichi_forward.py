@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from neural_field_cases import SPEC, make_case, relative_error, rounded, run_train_step, upload
+from neural_field_cases import MIDPOINT_SPEC, SPEC, make_case, relative_error, rounded, run_train_step, upload
 from kernels.reference import encoding, training
 from kernels.reference.losses import LossConfig
 from kernels.taichi.field import as_ndarray, build_kernels
@@ -81,6 +81,24 @@ def test_train_step_forward_matches_reference(dtype):
     assert relative_error(terms, expected_terms) < TOLERANCE[dtype]
     np.testing.assert_allclose(terms[:, 3], terms[:, 0] + 4.0 * terms[:, 1] + 7.0 * terms[:, 2],
                                rtol=TOLERANCE[dtype])
+
+
+def test_train_step_with_midpoint_depths_matches_reference():
+    """model.rendered_depth 'midpoint': the renders, terms and gradients of the reference's
+    midpoint compositing, and really other depths than the paper's."""
+    params, slots, rays = make_case(seed=7, capacity=3, slots=[2, 0], rays=60)
+    kernels = build_kernels(MIDPOINT_SPEC, ti.f64)
+    terms, rendered, grads, _ = run_train_step(kernels, params, slots, rays, LossConfig())
+    expected_terms, expected, expected_grads = training.training_step(MIDPOINT_SPEC, params, slots, rays, LossConfig())
+    live = rays["ray_weight"] > 0
+    for name in ("rgb", "depth", "mask", "variance"):
+        assert relative_error(rendered[name][live], expected[name][live]) < 1e-5, name
+    assert relative_error(terms, expected_terms) < 1e-5
+    for name in ("grid_shape", "grid_color", "mlp_geometry", "mlp_color"):
+        assert relative_error(grads[name], expected_grads[name]) < 1e-5, name
+    _, paper, _ = training.training_step(SPEC, params, slots, rays, LossConfig(), with_gradients=False)
+    assert np.array_equal(paper["mask"], expected["mask"])  # only the depths move
+    assert relative_error(rendered["depth"][live], paper["depth"][live]) > 1e-3
 
 
 def test_object_without_rays_has_zero_terms_and_gradients():

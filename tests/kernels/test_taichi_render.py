@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from neural_field_cases import PARAM_ORDER, SPEC, make_case, relative_error, rounded, upload
+from neural_field_cases import MIDPOINT_SPEC, PARAM_ORDER, SPEC, make_case, relative_error, rounded, upload
 from kernels.reference import training
 from kernels.taichi.field import as_ndarray, build_kernels, render_image
 
@@ -25,6 +25,24 @@ def test_render_matches_reference(dtype, tolerance):
     for actual, reference in zip((rgb, depth, mask), expected):
         assert relative_error(actual.to_numpy(), reference) < tolerance
     assert np.all(mask.to_numpy()[missed] == 0.0) and np.all(depth.to_numpy()[missed] == 0.0)
+
+
+def test_render_with_midpoint_depths_matches_reference():
+    """model.rendered_depth 'midpoint': each uniform sample stands for its cell's near face, so the
+    depth is the paper's less half a sample step per unit of mask."""
+    params, slots, rays = make_case(seed=25, capacity=2, slots=[1, 0], rays=60)
+    kernels = build_kernels(MIDPOINT_SPEC, ti.f64, render_samples=24)
+    device = upload(params, ti.f64)
+    _, depth, mask = kernels.render(*(device[name] for name in PARAM_ORDER), as_ndarray(slots, ti.i32),
+                                    as_ndarray(rays["ray_origin"], ti.f64), as_ndarray(rays["ray_dir"], ti.f64))
+    _, expected_depth, expected_mask = training.render(MIDPOINT_SPEC, params, slots, rays["ray_origin"],
+                                                       rays["ray_dir"], 24)
+    assert relative_error(depth.to_numpy(), expected_depth) < 1e-5
+    assert relative_error(mask.to_numpy(), expected_mask) < 1e-5
+    _, paper_depth, paper_mask = training.render(SPEC, params, slots, rays["ray_origin"], rays["ray_dir"], 24)
+    hit = paper_mask > 1e-3
+    shortfall = (paper_depth - expected_depth)[hit] / paper_mask[hit]  # half a step of each ray's box interval
+    assert np.all(shortfall > 0) and np.array_equal(paper_mask, expected_mask)
 
 
 def test_render_inside_a_sub_box_matches_reference():

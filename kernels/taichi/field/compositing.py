@@ -3,8 +3,9 @@ sample's occupancy and colour; plus the opening loops of a training launch (accu
 per-object loss normaliser). Both training passes call these; float64 twins:
 `kernels.reference.rendering` (compositing) and `kernels.reference.losses` (losses).
 
-w_s = o_s T_s with T_s = prod_{j<s} (1 - o_j); C = sum w c, D = sum w t, M = sum w,
-V = sum w (t - D)^2. Per ray L = L_depth + lambda_col L_col + lambda_mask L_mask, scaled by
+w_s = o_s T_s with T_s = prod_{j<s} (1 - o_j); C = sum w c, D = sum w d, M = sum w,
+V = sum w (d - D)^2, d_s the depth sample s stands for (`ModelSpec.rendered_depth`: t_s, or
+(t_{s-1} + t_s) / 2 with d_0 = t_0). Per ray L = L_depth + lambda_col L_col + lambda_mask L_mask, scaled by
 ray_weight / sum of the object's ray weights; sqrt(V + eps) is a stop-gradient constant.
 
 Each pass hands in how it reads a sample (`load`) and where a sample's gradients go (`store`);
@@ -32,9 +33,11 @@ class Compositing(typing.NamedTuple):
 
 
 @functools.lru_cache(maxsize=None)
-def compositing(dt, num_samples: int) -> Compositing:
-    """The ti.funcs for rays of `num_samples` samples (a compile-time constant: unrolled)."""
+def compositing(dt, num_samples: int, rendered_depth: str) -> Compositing:
+    """The ti.funcs for rays of `num_samples` samples (a compile-time constant: unrolled), whose
+    weights stand for the depths `rendered_depth` ('midpoint' or 'sample', `ModelSpec`) names."""
     zero = 0.0
+    midpoint = rendered_depth == "midpoint"
 
     @ti.func
     def begin_step(grad_grid_shape: ti.template(), grad_grid_color: ti.template(),
@@ -66,7 +69,7 @@ def compositing(dt, num_samples: int) -> Compositing:
     @ti.func
     def composite(samples: ti.template(), load: ti.template(), b, r):
         """(rgb, depth, mask, variance) of one ray and its samples' (occupancy [S], 1 - occupancy [S],
-        rgb [S, 3], depth [S], transmittance [S]); `load(samples, b, r, s: template)` gives sample
+        rgb [S, 3], depth d [S], transmittance [S]); `load(samples, b, r, s: template)` gives sample
         s's (o, 1 - o, rgb [3], t) (1 - o as sigmoid(-pre): exact where o -> 1 in f32)."""
         o = ti.Vector([zero] * num_samples, dt=dt)
         transmittance = ti.Vector([zero] * num_samples, dt=dt)
@@ -77,13 +80,18 @@ def compositing(dt, num_samples: int) -> Compositing:
         depth_r = ti.cast(zero, dt)
         mask_r = ti.cast(zero, dt)
         through = ti.cast(1.0, dt)
+        previous_t = ti.cast(zero, dt)
         for s in ti.static(range(num_samples)):
             o_s, free_s, c_s, t_s = load(samples, b, r, s)
             o[s] = o_s
             free[s] = free_s
             for a in ti.static(range(3)):
                 cs[s, a] = c_s[a]
-            ts[s] = t_s
+            if ti.static(midpoint and s > 0):
+                ts[s] = 0.5 * (previous_t + t_s)
+            else:
+                ts[s] = t_s
+            previous_t = t_s
             transmittance[s] = through
             w = o[s] * through
             for a in ti.static(range(3)):

@@ -167,7 +167,7 @@ def _build(spec: ModelSpec, dt, plan: BlockPlan, shared: bool):  # noqa: C901 - 
     encoding = build_encoding(spec, dt)
     encodings = tuple(encoding.block(memory, offset) for offset in plan.encodings)  # shape, colour grid
     to_cube, inside, sigmoid = point_funcs(dt)
-    rays_ = compositing(dt, num_samples)
+    rays_ = compositing(dt, num_samples, spec.rendered_depth)
     arr1, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
     depth = max(len(mlp.layers) for mlp in mlps)

@@ -55,6 +55,7 @@ def render_kernel(spec: ModelSpec, dt, render_samples: int, feature_major: bool,
     to_cube, inside, _ = point_funcs(dt)
     _, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
+    midpoint = spec.rendered_depth == "midpoint"
 
     @ti.kernel
     def render(grid_shape: arr2, grid_color: arr2, mlp_geometry: arr2, mlp_color: arr2, world_to_cube: arr3,
@@ -87,13 +88,17 @@ def render_kernel(spec: ModelSpec, dt, render_samples: int, feature_major: bool,
                 step = (t_far - t_near) / render_samples
                 for s in range(render_samples):
                     t = t_near + (s + 0.5) * step
+                    # the depth the sample's weight stands for (ModelSpec.rendered_depth)
+                    d = t
+                    if ti.static(midpoint):
+                        d = t - 0.5 * step
                     x = origin + t * direction
                     if inside(x):
                         occupancy, free, rgb = field_at(grid_shape, grid_color, mlp_geometry, mlp_color,
                                                         act_g, act_c, slot, b, r, x, True)
                         w = occupancy * through
                         color_r += w * rgb
-                        depth_r += w * t
+                        depth_r += w * d
                         mask_r += w
                         through *= free
                         if through < min_transmittance:

@@ -78,7 +78,7 @@ def _build(spec: ModelSpec, dt, options: StagedOptions, geometry: MlpLayout, col
     mlp = sample_mlp(dt, options.feature_major, options.mlp_block)
     reduce_weight_gradients = weight_gradient_reduction(dt, options.feature_major, options.reduction_tile,
                                                         options.interleaved_reduction, REGISTER_BLOCK)
-    rays_ = compositing(dt, num_samples)
+    rays_ = compositing(dt, num_samples, spec.rendered_depth)
     arr1, arr2, arr3, idx1 = array_types(dt)
     zero = 0.0
 
