@@ -33,6 +33,24 @@ from kernels.common.camera import backproject
 Box = tuple[np.ndarray, np.ndarray]
 
 
+def open3d_integration_intrinsic(intrinsic):
+    """The camera matrix to hand `VoxelBlockGrid.integrate`, from one in the project's convention
+    (pixel centres at integers, docs/conventions.md).
+
+    Open3D's integration projects a voxel to (u, v) and reads pixel (int(u), int(v)), truncating:
+    pixel k covers [k, k + 1), its centre at k + 0.5. With the principal point moved by half a pixel
+    it reads the pixel nearest to the projection, as the generator rendered it; unmoved, every
+    depth lands half a pixel off, 1 mm on surfaces seen at an angle from a metre (measured on the
+    tabletop: the TSDF meshes' signed offset from GT followed a half-pixel shift object by object).
+    `compute_unique_block_coordinates` unprojects pixel k at k and keeps the plain matrix."""
+    import open3d.core as o3c
+
+    shifted = intrinsic.numpy().copy()
+    shifted[0, 2] += 0.5
+    shifted[1, 2] += 0.5
+    return o3c.Tensor(shifted, o3c.float64)
+
+
 def gt_object_boxes(objects: Iterable, margin_m: float = 0.0) -> dict[int, Box]:
     """{instance_id: (min [3], max [3])} world-frame boxes of GT object meshes (+ margin), from
     `engine.datasets.ObjectInfo`-like entries (`.instance_id`, `.mesh` path)."""
@@ -158,7 +176,8 @@ class TSDFObjectMapper:
             if "No block is touched" in str(error):
                 return
             raise
-        volume.integrate(blocks, depth_image, color, intrinsic, extrinsic, 1.0, self.config.depth_max_m, multiplier)
+        volume.integrate(blocks, depth_image, color, open3d_integration_intrinsic(intrinsic), extrinsic, 1.0,
+                         self.config.depth_max_m, multiplier)
 
     def _extract(self, volume) -> trimesh.Trimesh | None:
         mesh = volume.extract_triangle_mesh(weight_threshold=self.config.min_weight).to_legacy()

@@ -35,15 +35,15 @@ def smoke_metrics(smoke, tmp_path_factory):
 
 def test_every_object_is_reconstructed_accurately_on_seen_parts(smoke_metrics):
     # Exact depth and masks: what remains is the marching-cubes interpolation on 5 mm voxels
-    # and the ~5 mm pixel footprint at 1-2 m (320 px, fx ~ 230). Half a voxel on average is the
-    # bound; a pose-convention or masking error shifts surfaces by centimetres.
+    # (0.2-0.8 mm measured). A pose-convention or masking error shifts surfaces by centimetres;
+    # depth read half a pixel off (Open3D's own pixel convention) gave 1.7-2.1 mm.
     objects = smoke_metrics["objects"]
     assert set(objects) == {"1", "2", "3"} and all(o["reconstructed"] for o in objects.values())
     for entry in objects.values():
         seen = entry["surface"]["seen"]
-        assert seen["acc_cm"] < 0.4, entry["name"]
+        assert seen["acc_cm"] < 0.14, entry["name"]
         assert seen["comp_cm"] < 1.0 and seen["cr_5cm_pct"] > 95.0, entry["name"]
-    assert smoke_metrics["object_mean"]["surface"]["seen"]["acc_cm"] < 0.3
+    assert smoke_metrics["object_mean"]["surface"]["seen"]["acc_cm"] < 0.1
 
 
 def test_frame_times_are_recorded_per_frame(smoke):
@@ -98,3 +98,30 @@ def test_config_and_boxes_are_validated():
         TSDFConfig(object_voxel_m=0.0)
     with pytest.raises(ValueError, match="instance 4"):
         TSDFObjectMapper(TSDFConfig(), {4: (np.ones(3), np.zeros(3))})
+
+
+def test_fusion_reads_each_voxel_from_the_pixel_it_projects_nearest_to():
+    """A plane tilted 60 degrees from the view axis, depth rendered in the project's pixel
+    convention (centres at integers): the fused surface lies on the plane. Read half a pixel off
+    (Open3D's own convention), every point moves ~1.4 mm along the normal at 1 m."""
+    from engine.datasets.frame import Frame
+    from kernels.common.camera import Intrinsics
+
+    intrinsics = Intrinsics(fx=300.0, fy=300.0, cx=159.5, cy=119.5, width=320, height=240)
+    normal = np.array([np.sin(np.radians(60.0)), 0.0, -np.cos(np.radians(60.0))])
+    point_on_plane = np.array([0.0, 0.0, 1.0])
+    mapper = TSDFObjectMapper(TSDFConfig(integrate_background=False))
+    u, v = np.meshgrid(np.arange(320.0), np.arange(240.0))
+    for shift in (-0.06, -0.03, 0.0, 0.03, 0.06):  # a few camera positions along x (world = camera 0 + shift)
+        origin = np.array([shift, 0.0, 0.0])
+        rays = np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], -1)
+        depth = ((point_on_plane - origin) @ normal) / (rays @ normal)  # planar z along each pixel's ray
+        instance = np.where((np.abs(rays[..., 0] * depth) < 0.12) & (np.abs(rays[..., 1] * depth) < 0.12), 1, 0)
+        pose = np.eye(4)
+        pose[:3, 3] = origin
+        mapper.step(Frame(index=0, rgb=np.full((240, 320, 3), 0.5, np.float32), depth=depth.astype(np.float32),
+                          instance=instance.astype(np.int32), semantic=None, T_wc=pose, intrinsics=intrinsics))
+    vertices = np.asarray(mapper.meshes()[1].vertices)
+    signed = (vertices - point_on_plane) @ normal
+    assert len(vertices) > 500
+    assert abs(np.median(signed)) < 3e-4, np.median(signed)
