@@ -16,7 +16,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from kernels.spec import ModelSpec
+from kernels.spec import RENDERED_DEPTHS, ModelSpec
 from kernels.host.losses import LossConfig as KernelLossWeights
 from kernels.host.pointcloud import ObjectCloudConfig
 
@@ -46,13 +46,20 @@ class ModelConfig:
     finest_cell_m: float = 0.01
     """Target side of the finest grid cell of an object, metres: chooses its size class (see
     `larger_base_resolutions`; no effect with one class)."""
+    rendered_depth: str = "sample"
+    """Where a sample's weight sits in the rendered depth: 'sample' (the paper) at the sample;
+    'midpoint' between it and the previous sample (`kernels.spec.ModelSpec.rendered_depth`). With
+    'sample', training puts surfaces about 1.4 mm in front of the measured depth on the tabletop
+    demo, 'midpoint' 0.5 mm behind it; 'midpoint' gains 3 points of CR@5mm there but loses
+    0.02 cm of seen accuracy, so the paper's stays the default (docs/quality.md, Surface bias)."""
 
     def spec(self, samples_per_ray: int, size_class: int = 0) -> ModelSpec:
         """The ModelSpec of size class `size_class` (0: the smallest, N0 = grid_base_resolution)."""
         base = (self.grid_base_resolution, *self.larger_base_resolutions)[size_class]
         return ModelSpec(grid_levels=self.grid_levels, grid_base_resolution=base,
                          grid_scale=self.grid_scale, geometry_hidden=tuple(self.geometry_hidden),
-                         color_hidden=tuple(self.color_hidden), samples_per_ray=samples_per_ray)
+                         color_hidden=tuple(self.color_hidden), samples_per_ray=samples_per_ray,
+                         rendered_depth=self.rendered_depth)
 
     def class_specs(self, samples_per_ray: int) -> tuple[ModelSpec, ...]:
         """The ModelSpec of every size class, smallest first."""
@@ -184,6 +191,10 @@ class ObjectConfig:
     cloud_edge_jump_m: float = 0.05
     """Depth step between adjacent same-id pixels that makes an edge, metres: the farther pixel
     starts a dropped band; a steady slope (surfaces seen at grazing angles) is kept."""
+    cloud_edge_gap_px: int = 4
+    """Pixels of the object without depth that the edge test looks across (0 = adjacent pixels
+    only): sensors lose depth along edges, and a mask spilled past the silhouette then has no
+    valid pixel of its object next to it (docs/quality.md, Boxes from grazing and split views)."""
     cloud_min_frames: int = 2
     """A voxel reaches the box only if seen in at least this many distinct frames."""
     cloud_min_neighbours: int = 1
@@ -201,7 +212,8 @@ class ObjectConfig:
         return ObjectCloudConfig(voxel_size=self.voxel_size_m, max_voxels=self.cloud_max_voxels,
                                  min_mask_pixels=self.min_mask_pixels, min_growth_pixels=self.min_growth_pixels,
                                  edge_window=self.cloud_edge_window_px,
-                                 edge_jump=self.cloud_edge_jump_m, min_frames=self.cloud_min_frames,
+                                 edge_jump=self.cloud_edge_jump_m, edge_gap=self.cloud_edge_gap_px,
+                                 min_frames=self.cloud_min_frames,
                                  min_neighbours=self.cloud_min_neighbours, box_margin=self.box_margin_frac,
                                  min_component_fraction=self.cloud_min_component_frac,
                                  min_component_area=self.cloud_min_component_area_m2)
@@ -719,6 +731,9 @@ def validate(config: MapperConfig) -> None:
     if config.meshing.report_min_training_steps < 0:
         raise ConfigError(f"meshing.report_min_training_steps: must be at least 0, got "
                           f"{config.meshing.report_min_training_steps}")
+    if model.rendered_depth not in RENDERED_DEPTHS:
+        raise ConfigError(f"model.rendered_depth: must be one of {', '.join(RENDERED_DEPTHS)}, got "
+                          f"{model.rendered_depth!r}")
     if config.meshing.clip_region not in CLIP_REGIONS:
         raise ConfigError(f"meshing.clip_region: must be one of {', '.join(CLIP_REGIONS)}, got "
                           f"{config.meshing.clip_region!r}")
@@ -749,6 +764,7 @@ def validate(config: MapperConfig) -> None:
                  "meshing.min_component_area_frac": (config.meshing.min_component_area_frac, 1.0),
                  "objects.cloud_min_component_frac": (config.objects.cloud_min_component_frac, 1.0),
                  "objects.cloud_edge_window_px": (config.objects.cloud_edge_window_px, math.inf),
+                 "objects.cloud_edge_gap_px": (config.objects.cloud_edge_gap_px, math.inf),
                  "objects.cloud_min_neighbours": (config.objects.cloud_min_neighbours, 26)}
     registration = priors.registration
     for name in ("min_fitness", "min_in_mask", "min_not_in_front", "ransac_confidence"):

@@ -36,6 +36,10 @@ class ObjectCloudConfig:
     edge_jump: float = 0.05
     """Depth step between adjacent same-id pixels that makes an edge, metres: the farther pixel
     starts a dropped band; a steady slope (grazing views) is kept."""
+    edge_gap: int = 4
+    """Same-id pixels without depth that the edge test looks across, pixels (0 = adjacent pixels
+    only): a sensor drops depth along the edge itself, and the spilled pixels behind it then have
+    no valid same-id neighbour to be compared with."""
     min_frames: int = 2
     """A voxel reaches the box only if seen in at least this many distinct frames."""
     min_neighbours: int = 1
@@ -67,8 +71,8 @@ class ObjectCloudConfig:
             raise ValueError(f"min_component_fraction must lie in [0, 1], got {self.min_component_fraction}")
         if not self.min_component_area >= 0:
             raise ValueError(f"min_component_area must be >= 0 m^2, got {self.min_component_area}")
-        if self.edge_window < 0 or not self.edge_jump > 0:
-            raise ValueError("edge_window must be >= 0 pixels and edge_jump > 0 metres")
+        if self.edge_window < 0 or not self.edge_jump > 0 or self.edge_gap < 0:
+            raise ValueError("edge_window and edge_gap must be >= 0 pixels and edge_jump > 0 metres")
         if self.box_margin < 0:
             raise ValueError(f"box_margin must be >= 0, got {self.box_margin}")
 

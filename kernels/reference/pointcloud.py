@@ -9,7 +9,10 @@ Per frame (`integrate`):
    by more than `edge_jump` (5 cm) than an adjacent (8-neighbour) pixel of the same id, or it
    reaches such a pixel through at most `edge_window` (2) adjacent same-id pixels, each step
    within `edge_jump` in depth. A dilated or misaligned mask spills onto the background behind
-   the silhouette as such a band (it would persist over frames and pass rule 5). A surface seen
+   the silhouette as such a band (it would persist over frames and pass rule 5). Where the sensor
+   lost depth along the edge, the comparison looks across up to `edge_gap` (4) same-id pixels
+   without depth, the step growing with the distance (s pixels away: nearer by more than
+   s * `edge_jump`). A surface seen
    at a grazing angle changes depth steadily from pixel to pixel and is kept: a rule that only
    compared pixels up to `edge_window` apart dropped every pixel of a far cushion seen edge-on
    (adjacent pixels 3 cm apart in depth, 6 cm at 2 px), so its box kept a third of the cushion.
@@ -53,28 +56,34 @@ from kernels.host.pointcloud import (NEIGHBOUR_OFFSETS, GrowthReport, ObjectBoxe
 EIGHT_NEIGHBOURS = tuple((dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != (0, 0))
 
 
-def behind_own_edge(depth: np.ndarray, instance: np.ndarray, window: int, jump: float) -> np.ndarray:
+def behind_own_edge(depth: np.ndarray, instance: np.ndarray, window: int, jump: float, gap: int = 0) -> np.ndarray:
     """[H, W] bool: the band behind an object's own depth edge (rule 2 of the module docstring).
 
-    Seeds: pixels with an adjacent same-id pixel of valid depth nearer by more than `jump`. The band
-    then grows `window - 1` times by adjacent same-id pixels whose depth is within `jump` of a
-    band pixel's."""
+    Seeds: pixels of valid depth that, walking in one of the 8 directions over at most `gap`
+    same-id pixels without depth, reach a same-id pixel of valid depth at step s that is nearer by
+    more than s * `jump` (s = 1: the adjacent pixel). The band then grows `window - 1` times by
+    adjacent same-id pixels whose depth is within `jump` of a band pixel's."""
     height, width = depth.shape
     if window <= 0:
         return np.zeros(depth.shape, bool)
     values = depth.astype(np.float64)
-    padded_depth = np.pad(values, 1)
-    padded_ids = np.pad(instance, 1, constant_values=-1)
+    pad = 1 + gap
+    padded_depth = np.pad(values, pad)
+    padded_ids = np.pad(instance, pad, constant_values=-1)
 
     def neighbour(padded: np.ndarray, dv: int, du: int) -> np.ndarray:
-        return padded[1 + dv: 1 + dv + height, 1 + du: 1 + du + width]
+        return padded[pad + dv: pad + dv + height, pad + du: pad + du + width]
 
     band = np.zeros(depth.shape, bool)
     for dv, du in EIGHT_NEIGHBOURS:
-        other = neighbour(padded_depth, dv, du)
-        band |= (neighbour(padded_ids, dv, du) == instance) & (other > 0) & (other < values - jump)
+        walking = values > 0  # still crossing same-id pixels without depth in this direction
+        for step in range(1, gap + 2):
+            other = neighbour(padded_depth, step * dv, step * du)
+            same = neighbour(padded_ids, step * dv, step * du) == instance
+            band |= walking & same & (other > 0) & (other < values - step * jump)
+            walking &= same & (other <= 0)
     for _ in range(window - 1):
-        padded_band = np.pad(band, 1)
+        padded_band = np.pad(band, pad)
         grown = band.copy()
         for dv, du in EIGHT_NEIGHBOURS:
             other = neighbour(padded_depth, dv, du)
@@ -156,7 +165,8 @@ class ReferenceObjectClouds:
 
         usable = depth
         if self.config.edge_window > 0:
-            usable = np.where(behind_own_edge(depth, instance, self.config.edge_window, self.config.edge_jump),
+            usable = np.where(behind_own_edge(depth, instance, self.config.edge_window, self.config.edge_jump,
+                                              self.config.edge_gap),
                               0.0, depth).astype(np.float32)
         points, flat = backproject_with_pixels(usable, camera, pose)
         ids_of_points = instance.reshape(-1)[flat]

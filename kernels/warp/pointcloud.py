@@ -134,14 +134,16 @@ def own_edge_band(
     depth: wp.array2d(dtype=wp.float32),
     instance: wp.array2d(dtype=wp.int32),
     jump: wp.float64,
+    gap: int,
     seeds: int,
     band_in: wp.array2d(dtype=wp.int32),
     band_out: wp.array2d(dtype=wp.int32),
 ):
     """The band behind an object's own depth edge (kernels.reference.pointcloud.behind_own_edge).
-    seeds != 0: band_out = pixels with an adjacent same-id pixel of valid depth nearer by more than
-    `jump` (band_in unread); else one growth step: band_in plus the adjacent same-id pixels within
-    `jump` in depth of a band_in pixel."""
+    seeds != 0: band_out = pixels of valid depth that reach, across at most `gap` same-id pixels
+    without depth, a same-id pixel of valid depth s steps away nearer by more than s * `jump`
+    (band_in unread); else one growth step: band_in plus the adjacent same-id pixels within `jump`
+    in depth of a band_in pixel."""
     v, u = wp.tid()
     z = wp.float64(depth[v, u])
     marked = int(0)
@@ -149,16 +151,33 @@ def own_edge_band(
         marked = band_in[v, u]
     for dv in range(-1, 2):
         for du in range(-1, 2):
-            vv = v + dv
-            uu = u + du
-            if (dv != 0 or du != 0) and vv >= 0 and vv < depth.shape[0] and uu >= 0 and uu < depth.shape[1]:
-                if instance[vv, uu] == instance[v, u]:
-                    other = wp.float64(depth[vv, uu])
-                    if seeds != 0:
-                        if other > wp.float64(0.0) and other < z - jump:
-                            marked = 1
-                    elif band_in[vv, uu] != 0 and wp.abs(other - z) <= jump:
-                        marked = 1
+            if dv != 0 or du != 0:
+                if seeds != 0:
+                    walking = int(1)
+                    if z <= wp.float64(0.0):
+                        walking = 0
+                    for step in range(1, gap + 2):
+                        vv = v + step * dv
+                        uu = u + step * du
+                        if walking != 0:
+                            if vv < 0 or vv >= depth.shape[0] or uu < 0 or uu >= depth.shape[1]:
+                                walking = 0
+                            elif instance[vv, uu] != instance[v, u]:
+                                walking = 0
+                            else:
+                                other = wp.float64(depth[vv, uu])
+                                if other > wp.float64(0.0):
+                                    if other < z - wp.float64(step) * jump:
+                                        marked = 1
+                                    walking = 0
+                else:
+                    vv = v + dv
+                    uu = u + du
+                    if vv >= 0 and vv < depth.shape[0] and uu >= 0 and uu < depth.shape[1]:
+                        if instance[vv, uu] == instance[v, u]:
+                            other = wp.float64(depth[vv, uu])
+                            if band_in[vv, uu] != 0 and wp.abs(other - z) <= jump:
+                                marked = 1
     band_out[v, u] = marked
 
 
@@ -585,10 +604,12 @@ class ObjectClouds:
         if self.config.edge_window <= 0:
             band.zero_()
             return band
-        jump = float(self.config.edge_jump)
-        wp.launch(own_edge_band, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, 1, spare, band])
+        jump, gap = float(self.config.edge_jump), int(self.config.edge_gap)
+        wp.launch(own_edge_band, dim=depth.shape, device=self.device,
+                  inputs=[depth, instance, jump, gap, 1, spare, band])
         for _ in range(self.config.edge_window - 1):
-            wp.launch(own_edge_band, dim=depth.shape, device=self.device, inputs=[depth, instance, jump, 0, band, spare])
+            wp.launch(own_edge_band, dim=depth.shape, device=self.device,
+                      inputs=[depth, instance, jump, gap, 0, band, spare])
             band, spare = spare, band
         return band
 

@@ -76,6 +76,7 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"meshing": {"clip_margin_m": -0.01}}, r"meshing.clip_margin_m: must be at least 0"),
     ({"optim": {"finish_min_steps": -1}}, r"optim.finish_min_steps: must be at least 0"),
     ({"objects": {"cloud_min_component_area_m2": -1}}, r"objects.cloud_min_component_area_m2: must be at least 0"),
+    ({"model": {"rendered_depth": "centre"}}, r"model.rendered_depth: must be one of midpoint, sample"),
 ])
 def test_new_sections_are_validated(overrides, message):
     with pytest.raises(ConfigError, match=message):
@@ -95,6 +96,14 @@ def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
                                optim=dataclasses.replace(faithful.optim, finish_min_steps=100)) == default
     with pytest.raises(ConfigError, match="unknown preset 'fats'"):
         load_config(preset="fast+fats")
+
+
+def test_rendered_depth_reaches_every_size_class_and_the_background():
+    config = load_config({"model": {"rendered_depth": "midpoint"}})
+    specs = config.model.class_specs(config.sampling.samples_per_ray)
+    assert len(specs) == 3 and {spec.rendered_depth for spec in specs} == {"midpoint"}
+    assert config.background.spec(specs[0]).rendered_depth == "midpoint"
+    assert load_config().model.spec(14).rendered_depth == "sample"  # the paper's
 
 
 def test_kernel_configs_are_built_from_the_config_classes():

@@ -66,6 +66,8 @@ def assert_same_report(ours, expected):
     ObjectCloudConfig(voxel_size=0.02, max_voxels=64, min_mask_pixels=100),
     ObjectCloudConfig(voxel_size=0.005, max_voxels=4096, min_mask_pixels=50, min_frames=1, min_neighbours=3),
     ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=300, min_growth_pixels=60),
+    # edges every few pixels, seen across the frames' holes
+    ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=50, edge_jump=0.02, edge_gap=3),
 ])
 def test_matches_reference_on_random_frames(backend, config):
     rng = np.random.default_rng(1)
@@ -113,7 +115,35 @@ def test_own_edge_band_drops_a_spilled_mask_and_keeps_a_grazing_surface(backend)
         clouds = ObjectClouds(ObjectCloudConfig(edge_window=window), device=device(backend))
         ours = clouds._behind_own_edge(wp.array(depth, dtype=wp.float32, device=clouds.device),
                                        wp.array(instance, dtype=wp.int32, device=clouds.device)).numpy()
-        np.testing.assert_array_equal(ours != 0, behind_own_edge(depth, instance, window, 0.05))
+        np.testing.assert_array_equal(ours != 0, behind_own_edge(depth, instance, window, 0.05, gap=4))
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_own_edge_band_looks_across_the_depth_a_sensor_lost_at_the_edge(backend):
+    """The spill of the grazing-plane frame, with the plane's last columns before the silhouette
+    without depth (edge dropout): the spilled pixels have no valid same-id neighbour. Looking
+    across the gap they are dropped (1.4 m behind, over 2 steps: far more than 2 x 5 cm); holes in
+    the grazing slope itself, 6 cm per 2 px, are no edge."""
+    import warp as wp
+
+    depth, instance = spilled_band_on_a_grazing_plane()
+    depth[:, 18:20] = 0.0  # the edge lost its depth
+    depth[:10, 8] = 0.0  # a hole in the slope: 3 cm per column on either side
+    assert not behind_own_edge(depth, instance, window=2, jump=0.05, gap=0)[:, 20:22].any()  # adjacent only
+    assert not behind_own_edge(depth, instance, window=2, jump=0.05, gap=1)[:, 20].any()  # 3 steps away
+    band = behind_own_edge(depth, instance, window=2, jump=0.05, gap=2)
+    assert band[:, 20:22].all()
+    assert not band[:, :20].any() and not band[:15, 22:].any()
+    # a step of 8 cm over two pixels is not an edge at 5 cm per step
+    sloped = depth.copy()
+    sloped[:, 20:22] = depth[:, 17:18] + 0.08
+    assert not behind_own_edge(sloped, instance, window=2, jump=0.05, gap=2)[:, 20:22].any()
+    for gap in (0, 1, 2, 3):
+        for frame in (depth, sloped):
+            clouds = ObjectClouds(ObjectCloudConfig(edge_window=2, edge_gap=gap), device=device(backend))
+            ours = clouds._behind_own_edge(wp.array(frame, dtype=wp.float32, device=clouds.device),
+                                           wp.array(instance, dtype=wp.int32, device=clouds.device)).numpy()
+            np.testing.assert_array_equal(ours != 0, behind_own_edge(frame, instance, 2, 0.05, gap=gap))
 
 
 @pytest.mark.parametrize("backend", backends())
