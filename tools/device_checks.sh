@@ -34,7 +34,8 @@
 # mapper scaling`; call 3 while warm carry device_cache `bash tools/device_checks.sh e2e`; call 4
 # `bash tools/device_checks.sh tests` if device time is left. Each call must end within 600 s.
 # E2E_BACKEND=cpu E2E_FRAMES=4 E2E_PRESET=fast rehearse the e2e path on the CPU machine.
-# E2E_SCENES="tabletop:60" (name:frames, space-separated) picks the e2e scenes.
+# E2E_SCENES="tabletop:60" (name:frames, space-separated) picks the e2e scenes; E2E_PRESETS="paper
+# paper-faithful" runs each scene once per preset (runs/<scene>, then runs/<scene>_<preset>).
 set -uo pipefail
 out=${OUT:-/tmp/priormap_device}
 logs="$out/logs"
@@ -261,7 +262,7 @@ for what in "$@"; do
     ;;
   e2e)
     backend=${E2E_BACKEND:-gpu}
-    preset=${E2E_PRESET:-paper}
+    presets=${E2E_PRESETS:-${E2E_PRESET:-paper}}  # the first one's run is runs/<scene>, the others' runs/<scene>_<preset>
     data=${E2E_DATA:-/tmp/e2e}
     pack=device_cache/e2e
     if [ "$backend" = gpu ]; then
@@ -280,21 +281,27 @@ for what in "$@"; do
       frames=${scene#*:}
       time_it "generate $name ($frames frames)" "$logs/generate_$name.txt" 400 python tools/generate_scene.py \
         --preset "$name" --frames "$frames" --out "$data/$name" --seed 0 --no-progress || continue
-      time_it "reconstruct $name --backend $backend --preset $preset" "$logs/reconstruct_$name.txt" 500 \
-        python tools/reconstruct.py "$data/$name/seq0" --out "$data/runs/$name" --backend "$backend" \
-        --preset "$preset" --seed 0 --no-progress
-      python -c 'import json, statistics, sys
+      runs=()
+      for preset in $presets; do
+        run=$name
+        [ "$preset" = "${presets%% *}" ] || run=${name}_$preset
+        runs+=("runs/$run")
+        time_it "reconstruct $name --backend $backend --preset $preset" "$logs/reconstruct_$run.txt" 500 \
+          python tools/reconstruct.py "$data/$name/seq0" --out "$data/runs/$run" --backend "$backend" \
+          --preset "$preset" --seed 0 --no-progress
+        python -c 'import json, statistics, sys
 timings = json.load(open(sys.argv[1]))
 rows = timings["per_frame"][5:] or timings["per_frame"]
 keys = [key for key in rows[0] if key != "frame"]
 print("median ms/frame after frame 5:", {key: round(statistics.median(row.get(key, 0.0) for row in rows), 1)
                                          for key in keys}, "final meshing ms", round(timings["final_meshing_ms"]))' \
-        "$data/runs/$name/timings.json" 2>&1 | indent
+          "$data/runs/$run/timings.json" 2>&1 | indent
+      done
       # what the CPU machine needs to evaluate beside TSDF on the same frames: the meshes, this
       # machine's depth and masks (its renderer differs from the CPU machine's), checksums
       (cd "$data" && find "$name" -name "*.ply" -path "*meshes*" | sort | xargs sha256sum >"runs/$name/gt_meshes.sha256"
        cd "$data/$name/seq0" && sha256sum rgb/rgb_0.png rgb/rgb_1.png depth/depth_0.png >>"../../runs/$name/gt_meshes.sha256")
-      tar -C "$data" -cJf "$out/e2e_$name.tar.xz" --exclude checkpoint.npz "runs/$name" "$name/seq0/depth" \
+      tar -C "$data" -cJf "$out/e2e_$name.tar.xz" --exclude checkpoint.npz "${runs[@]}" "$name/seq0/depth" \
         "$name/seq0/semantic_instance" "$name/seq0/semantic_class" "$name/seq0/traj_w_c.txt" "$name/seq0/scene.json"
       note "e2e_$name.tar.xz: $(du -h "$out/e2e_$name.tar.xz" | cut -f1)"
       split_big "$out/e2e_$name.tar.xz"
@@ -336,7 +343,8 @@ print("median ms/frame after frame 5:", {key: round(statistics.median(row.get(ke
       done
       time_it "TSDF $name" "$logs/tsdf_$name.txt" 3000 python tools/reconstruct.py "$data/$name/seq0" \
         --out "$data/runs/${name}_tsdf" --method tsdf --seed 0 --no-progress
-      for run in "$data/device/runs/$name" "$data/runs/${name}_tsdf"; do
+      for run in "$data/device/runs/$name" "$data/device/runs/${name}"_* "$data/runs/${name}_tsdf"; do
+        [ -d "$run" ] || continue
         time_it "evaluate $run" "$logs/evaluate_$(basename "$run").txt" 3000 python tools/evaluate.py "$run" \
           --gt "$data/$name/seq0"
         [ -f "$run/eval/metrics.md" ] && head -30 "$run/eval/metrics.md" | indent
