@@ -311,12 +311,13 @@ class MeshingConfig:
     clip_margin_m: float = 0.0
     """Margin added on every side of the clip region ('box', 'observed'), metres: boxes can miss
     thin parts of an object that the model still completes (a mug's handle)."""
-    min_component_area_frac: float = 0.01
+    min_component_area_frac: float = 0.0
     """Drop each connected piece of an object's mesh whose area is below this fraction of its
-    largest piece's (0 = keep all, the paper): floaters in free space are small blobs detached
-    from the surface. Measured on the tabletop demo (docs/quality.md): 0.05 also drops real
-    parts that come out detached (a chair's legs: seen completion 0.48 -> 1.74 cm), 0.01 only
-    floaters (the table's seen accuracy 1.53 -> 1.24 cm, no completion lost)."""
+    largest piece's (0 = keep all, the paper's and the default). Before free-space carving, 0.01
+    dropped floaters (the tabletop table's seen accuracy 1.53 -> 1.24 cm); with carving on, the
+    floaters are carved and the rule only drops real parts that come out detached: on noisy frames
+    a chair's leg pieces (the tabletop's seen completion 0.55 -> 0.64 cm with 0.01), on the clean
+    room 0.27 -> 0.29 cm (docs/quality.md, Mesh extraction)."""
     carve_free_space: bool = True
     """Before marching cubes, empty every lattice node that the object's keyframe depth saw
     through (beyond the paper): a surface cannot stand where a camera saw past it. On the
@@ -569,7 +570,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The paper's behaviour wherever this project goes beyond it (issue 13), so its numbers can be
     # reproduced: one entry per extension. Combine with another preset: "fast+paper-faithful".
     "paper-faithful": {
-        "meshing": {"clip_region": "cube", "min_component_area_frac": 0.0, "carve_free_space": False},
+        "meshing": {"clip_region": "cube", "carve_free_space": False},
         "model": {"larger_base_resolutions": []},
         "optim": {"finish_min_steps": 0},
     },
