@@ -50,8 +50,9 @@ class ModelConfig:
     """Where a sample's weight sits in the rendered depth: 'sample' (the paper) at the sample;
     'midpoint' between it and the previous sample (`kernels.spec.ModelSpec.rendered_depth`). With
     'sample', training puts surfaces about 1.4 mm in front of the measured depth on the tabletop
-    demo, 'midpoint' 0.5 mm behind it; 'midpoint' gains 3 points of CR@5mm there but loses
-    0.02 cm of seen accuracy, so the paper's stays the default (docs/quality.md, Surface bias)."""
+    demo (median along the measured rays), 'midpoint' 0.6 mm behind it; 'midpoint' gains 3
+    points of CR@5mm there but loses 0.02 cm of seen accuracy, so the paper's stays the default
+    (docs/quality.md, Seen accuracy)."""
 
     def spec(self, samples_per_ray: int, size_class: int = 0) -> ModelSpec:
         """The ModelSpec of size class `size_class` (0: the smallest, N0 = grid_base_resolution)."""

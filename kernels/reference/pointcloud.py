@@ -56,7 +56,7 @@ from kernels.host.pointcloud import (NEIGHBOUR_OFFSETS, GrowthReport, ObjectBoxe
 EIGHT_NEIGHBOURS = tuple((dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != (0, 0))
 
 
-def behind_own_edge(depth: np.ndarray, instance: np.ndarray, window: int, jump: float, gap: int = 0) -> np.ndarray:
+def behind_own_edge(depth: np.ndarray, instance: np.ndarray, window: int, jump: float, gap: int) -> np.ndarray:
     """[H, W] bool: the band behind an object's own depth edge (rule 2 of the module docstring).
 
     Seeds: pixels of valid depth that, walking in one of the 8 directions over at most `gap`

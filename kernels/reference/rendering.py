@@ -8,14 +8,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from kernels.spec import RENDERED_DEPTHS
+
+
+def _is_sample(rendered_depth: str) -> bool:
+    """True for 'sample', False for 'midpoint' (`ModelSpec.rendered_depth`); anything else is refused."""
+    if rendered_depth not in RENDERED_DEPTHS:
+        raise ValueError(f"rendered_depth must be one of {RENDERED_DEPTHS}, got {rendered_depth!r}")
+    return rendered_depth == "sample"
+
 
 def sample_depths(t: np.ndarray, rendered_depth: str) -> np.ndarray:
     """d [R,S] of training samples t [R,S] (sorted along each ray) for `ModelSpec.rendered_depth`:
     'sample' d = t; 'midpoint' d_0 = t_0, d_s = (t_{s-1} + t_s) / 2."""
-    if rendered_depth == "sample":
+    if _is_sample(rendered_depth):
         return t
-    if rendered_depth != "midpoint":
-        raise ValueError(f"rendered_depth must be 'midpoint' or 'sample', got {rendered_depth!r}")
     return np.concatenate([t[:, :1], 0.5 * (t[:, :-1] + t[:, 1:])], axis=1)
 
 
@@ -78,8 +85,6 @@ def uniform_sample_depths(t_near: np.ndarray, t_far: np.ndarray, n: int, rendere
     samples; 'midpoint' the near face of each sample's cell (the samples' midpoints, with the first
     cell's near face for the first)."""
     t = uniform_samples(t_near, t_far, n)
-    if rendered_depth == "sample":
+    if _is_sample(rendered_depth):
         return t
-    if rendered_depth != "midpoint":
-        raise ValueError(f"rendered_depth must be 'midpoint' or 'sample', got {rendered_depth!r}")
     return t - 0.5 * ((t_far - t_near) / n)[:, None]

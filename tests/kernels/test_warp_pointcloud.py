@@ -104,13 +104,13 @@ def test_own_edge_band_drops_a_spilled_mask_and_keeps_a_grazing_surface(backend)
     import warp as wp
 
     depth, instance = spilled_band_on_a_grazing_plane()
-    band = behind_own_edge(depth, instance, window=2, jump=0.05)
+    band = behind_own_edge(depth, instance, window=2, jump=0.05, gap=4)
     assert not band[:, :20].any()  # pixels 2 apart differ by 6 cm: a slope, not an edge
     assert band[:, 20:22].all()  # the spill: an edge, then a step within 5 cm
     assert not band[15:, :10].any() and not band[:15, 22:].any()  # another id's edge, the background
-    only_seeds = behind_own_edge(depth, instance, window=1, jump=0.05)
+    only_seeds = behind_own_edge(depth, instance, window=1, jump=0.05, gap=4)
     assert only_seeds[:, 20].all() and not only_seeds[:, 21].any()
-    assert not behind_own_edge(depth, instance, window=0, jump=0.05).any()
+    assert not behind_own_edge(depth, instance, window=0, jump=0.05, gap=4).any()
     for window in (0, 1, 2, 3):
         clouds = ObjectClouds(ObjectCloudConfig(edge_window=window), device=device(backend))
         ours = clouds._behind_own_edge(wp.array(depth, dtype=wp.float32, device=clouds.device),
