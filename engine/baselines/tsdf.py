@@ -33,8 +33,8 @@ from kernels.common.camera import backproject
 Box = tuple[np.ndarray, np.ndarray]
 
 
-def open3d_integration_intrinsic(intrinsic):
-    """The camera matrix to hand `VoxelBlockGrid.integrate`, from one in the project's convention
+def open3d_integration_matrix(camera_matrix: np.ndarray) -> np.ndarray:
+    """The 3x3 camera matrix to hand `VoxelBlockGrid.integrate`, from one in the project's convention
     (pixel centres at integers, docs/conventions.md).
 
     Open3D's integration projects a voxel to (u, v) and reads pixel (int(u), int(v)), truncating:
@@ -43,12 +43,9 @@ def open3d_integration_intrinsic(intrinsic):
     depth lands half a pixel off, 1 mm on surfaces seen at an angle from a metre (measured on the
     tabletop: the TSDF meshes' signed offset from GT followed a half-pixel shift object by object).
     `compute_unique_block_coordinates` unprojects pixel k at k and keeps the plain matrix."""
-    import open3d.core as o3c
-
-    shifted = intrinsic.numpy().copy()
-    shifted[0, 2] += 0.5
-    shifted[1, 2] += 0.5
-    return o3c.Tensor(shifted, o3c.float64)
+    shifted = np.array(camera_matrix, dtype=np.float64)
+    shifted[:2, 2] += 0.5
+    return shifted
 
 
 def gt_object_boxes(objects: Iterable, margin_m: float = 0.0) -> dict[int, Box]:
@@ -124,7 +121,9 @@ class TSDFObjectMapper:
 
         started = time.perf_counter()
         device = o3c.Device(self.config.device)
-        intrinsic = o3c.Tensor(frame.intrinsics.matrix, o3c.float64)
+        # (block allocation, integration): the plain matrix and the one Open3D's integration reads right
+        intrinsic = (o3c.Tensor(frame.intrinsics.matrix, o3c.float64),
+                     o3c.Tensor(open3d_integration_matrix(frame.intrinsics.matrix), o3c.float64))
         extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(frame.T_wc, dtype=np.float64)), o3c.float64)
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.rgb, dtype=np.float32))).to(device)
         depth = np.where(np.isfinite(frame.depth), frame.depth, 0.0).astype(np.float32)
@@ -157,7 +156,7 @@ class TSDFObjectMapper:
         self.frames_integrated += 1
         return StepReport(self.frames_integrated - 1, {"fusion": elapsed * 1e3})
 
-    def _integrate(self, volume, voxel_m: float, trunc_m: float, color, depth: np.ndarray, intrinsic,
+    def _integrate(self, volume, voxel_m: float, trunc_m: float, color, depth: np.ndarray, intrinsic: tuple,
                    extrinsic) -> None:
         import open3d as o3d
         import open3d.core as o3c
@@ -168,7 +167,7 @@ class TSDFObjectMapper:
             o3c.Device(self.config.device))
         multiplier = trunc_m / voxel_m
         try:
-            blocks = volume.compute_unique_block_coordinates(depth_image, intrinsic, extrinsic, 1.0,
+            blocks = volume.compute_unique_block_coordinates(depth_image, intrinsic[0], extrinsic, 1.0,
                                                              self.config.depth_max_m, multiplier)
         except RuntimeError as error:
             # Open3D aborts when no valid pixel reaches a voxel block (a sliver of mask at the
@@ -176,8 +175,8 @@ class TSDFObjectMapper:
             if "No block is touched" in str(error):
                 return
             raise
-        volume.integrate(blocks, depth_image, color, open3d_integration_intrinsic(intrinsic), extrinsic, 1.0,
-                         self.config.depth_max_m, multiplier)
+        volume.integrate(blocks, depth_image, color, intrinsic[1], extrinsic, 1.0, self.config.depth_max_m,
+                         multiplier)
 
     def _extract(self, volume) -> trimesh.Trimesh | None:
         mesh = volume.extract_triangle_mesh(weight_threshold=self.config.min_weight).to_legacy()
