@@ -207,6 +207,12 @@ class ObjectConfig:
     """Surface (voxels x voxel face area) that admits a component whatever its fraction, m^2 (0 =
     the fraction alone): a large part seen apart from the rest of the object (a chair's seat) is
     no stray."""
+    cloud_max_foreign_ratio: float = 2.0
+    """A voxel reaches the box (and the mesh's observed region) only if the frames in which a pixel
+    labelled otherwise (another object, the background) fell into it are at most this multiple of
+    the frames that saw it under the object's id (0 = off): noisy masks that spill onto a
+    neighbour in some frames are outvoted by the frames that label the place correctly
+    (docs/quality.md, Noisy masks: the label vote)."""
 
     def cloud(self):
         """Settings of the objects' voxel clouds and boxes (kernels.warp.pointcloud)."""
@@ -217,7 +223,8 @@ class ObjectConfig:
                                  min_frames=self.cloud_min_frames,
                                  min_neighbours=self.cloud_min_neighbours, box_margin=self.box_margin_frac,
                                  min_component_fraction=self.cloud_min_component_frac,
-                                 min_component_area=self.cloud_min_component_area_m2)
+                                 min_component_area=self.cloud_min_component_area_m2,
+                                 max_foreign_ratio=self.cloud_max_foreign_ratio)
 
 
 @dataclasses.dataclass
@@ -260,9 +267,11 @@ class BackgroundConfig:
                                    grid_base_resolution=self.grid_base_resolution)
 
     def cloud(self, objects: ObjectConfig):
-        """Settings of the background's voxel cloud: the objects' with this coarser voxel and capacity."""
+        """Settings of the background's voxel cloud: the objects' with this coarser voxel and capacity,
+        without the label vote (its one id is everything that is not an object, and the objects
+        standing on it would outvote the floor beneath them)."""
         return dataclasses.replace(objects.cloud(), voxel_size=self.cloud_voxel_size_m,
-                                   max_voxels=self.cloud_max_voxels)
+                                   max_voxels=self.cloud_max_voxels, max_foreign_ratio=0.0)
 
 
 @dataclasses.dataclass
@@ -299,13 +308,16 @@ class MeshingConfig:
     """Lattice spacing of the background (room-sized) mesh, metres."""
     background_max_lattice_side: int = 128
     """Cap on background lattice vertices per side (128^3 = 2 M occupancy queries)."""
-    clip_region: str = "observed"
+    clip_region: str = "box"
     """What of an object's bounding cube is meshed (beyond the paper, which meshes the whole cube
-    its grids span: 'cube'). 'box': the object's box, the surface cut open at its faces; the model
-    was never supervised outside it, and what it holds there (a slab of the table under a banana)
-    is spurious. 'observed' (default): the box grown to cover every voxel of the object's cloud
-    seen in `objects.cloud_min_frames` frames plus `objects.box_margin_frac`, since the box keeps
-    only the cloud's large components and so can miss real parts (a table's legs)."""
+    its grids span: 'cube'). 'box' (default): the object's box, the surface cut open at its faces;
+    the model was never supervised outside it, and what it holds there (a slab of the table under
+    a banana) is spurious. 'observed': the box grown to cover every voxel of the object's cloud
+    seen in `objects.cloud_min_frames` frames without the label vote's objection, plus
+    `objects.box_margin_frac`: it was the default while the box kept only the cloud's largest
+    components and so missed real parts (a table's legs); since the component-area rule the box
+    holds them, and the stray voxels that 'observed' takes in on noisy frames mesh floaters far
+    outside the object (docs/quality.md, Mesh extraction)."""
     close_cuts: bool = False
     """Close a clipped mesh at the clip region's faces (a cap wherever the model is occupied
     there) instead of leaving the cut open."""
@@ -759,6 +771,9 @@ def validate(config: MapperConfig) -> None:
         raise ConfigError(f"priors.synthesis_fraction: must be in [0, 1), got {priors.synthesis_fraction}")
     if config.optim.finish_min_steps < 0:
         raise ConfigError(f"optim.finish_min_steps: must be at least 0, got {config.optim.finish_min_steps}")
+    if not config.objects.cloud_max_foreign_ratio >= 0:
+        raise ConfigError(f"objects.cloud_max_foreign_ratio: must be at least 0 (0 = off), got "
+                          f"{config.objects.cloud_max_foreign_ratio}")
     if not config.objects.cloud_min_component_area_m2 >= 0:
         raise ConfigError(f"objects.cloud_min_component_area_m2: must be at least 0, got "
                           f"{config.objects.cloud_min_component_area_m2}")

@@ -32,6 +32,7 @@ from engine.priors import ObjectPriors, load_entries, size_class_of_entry
 from engine.size_classes import class_state_key, size_class_for
 from engine.training import ModelGroup, RayDraw, sync
 from kernels.taichi.resample import resample_grids, transfer_objects
+from kernels.host.pointcloud import label_consistent
 from kernels.warp.pointcloud import ObjectClouds
 
 BACKGROUND_ID = 0
@@ -504,7 +505,8 @@ class Mapper:
         lower, upper = record.lower, record.upper
         cloud = self.clouds.cloud(record.instance_id) if self.config.meshing.clip_region == "observed" else None
         if cloud is not None:
-            seen = cloud.frames >= self.config.objects.cloud_min_frames
+            seen = (cloud.frames >= self.config.objects.cloud_min_frames) \
+                & label_consistent(cloud.frames, cloud.foreign_frames, self.clouds.config)
             if seen.any():
                 points = cloud.points[seen] @ record.rotation.T + record.translation
                 margin = self.config.objects.box_margin_frac * (points.max(axis=0) - points.min(axis=0)) \

@@ -1,5 +1,5 @@
 """Host-side pieces of the per-object voxel clouds and boxes: their config, result types and the
-acceptance rule (rules (a)-(c) of `kernels.reference.pointcloud`, whose docstring specifies the
+acceptance rule (rules (a)-(d) of `kernels.reference.pointcloud`, whose docstring specifies the
 clouds). Shared by `kernels.warp.pointcloud` and its float64 twin."""
 from __future__ import annotations
 
@@ -51,6 +51,11 @@ class ObjectCloudConfig:
     min_component_area: float = 0.02
     """...or at least this much surface, m^2 (its voxels times the voxel's face area; 0 = the
     fraction alone): a large part seen apart from the rest (a chair's seat) is no stray."""
+    max_foreign_ratio: float = 2.0
+    """A voxel reaches the box only if the frames in which a pixel of another label (another
+    object, the background) fell into it are at most this multiple of the frames that saw it under
+    the object's own id (0 = off): a mask that spills onto a neighbour in a few frames is outvoted
+    by the frames that label the same place correctly."""
     max_coarsenings: int = 16
     """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
 
@@ -75,6 +80,8 @@ class ObjectCloudConfig:
             raise ValueError("edge_window and edge_gap must be >= 0 pixels and edge_jump > 0 metres")
         if self.box_margin < 0:
             raise ValueError(f"box_margin must be >= 0, got {self.box_margin}")
+        if not self.max_foreign_ratio >= 0:
+            raise ValueError(f"max_foreign_ratio must be >= 0 (0 = off), got {self.max_foreign_ratio}")
 
 
 @dataclass
@@ -108,10 +115,13 @@ class VoxelCloud:
     """[N] int64 number of pixels that fell in the voxel over all frames."""
     frames: np.ndarray
     """[N] int64 distinct frames that saw the voxel (a lower bound after coarsening)."""
+    foreign_frames: np.ndarray
+    """[N] int64 distinct frames in which a pixel of another label fell into the voxel, counted from
+    the frame that created it (a lower bound after coarsening)."""
     neighbours: np.ndarray
     """[N] int64 occupied voxels among the 26 neighbours."""
     accepted: np.ndarray
-    """[N] bool: passes the min_frames / min_neighbours rule, so it shapes the box."""
+    """[N] bool: passes rules (a)-(d), so it shapes the box."""
 
 
 @dataclass
@@ -191,14 +201,46 @@ def large_components(keys: np.ndarray, min_fraction: float, min_voxels: float = 
     return (sizes[parent] >= min_fraction * sizes.max()) | (sizes[parent] >= min_voxels)
 
 
-def accepted_voxels(keys, frames, neighbours, config: ObjectCloudConfig, voxel_size: float) -> np.ndarray:
-    """[N] bool: the voxels that shape the box (rules (a)-(c) of the module docstring) of a cloud
-    whose voxels are `voxel_size` metres."""
-    candidate = (frames >= config.min_frames) & (neighbours >= config.min_neighbours)
-    accepted = np.zeros(len(keys), bool)
-    accepted[candidate] = large_components(keys[candidate], config.min_component_fraction,
-                                           min_component_voxels(config, voxel_size))
+def label_consistent(frames, foreign_frames, config: ObjectCloudConfig) -> np.ndarray:
+    """[N] bool: rule (d), the frames that saw a voxel under another label do not outvote its own."""
+    if config.max_foreign_ratio <= 0:
+        return np.ones(len(frames), bool)
+    return foreign_frames <= config.max_foreign_ratio * frames
+
+
+def candidate_voxels(frames, neighbours, config: ObjectCloudConfig) -> np.ndarray:
+    """[N] bool: rules (a) and (b), the per-voxel part of the acceptance."""
+    return (frames >= config.min_frames) & (neighbours >= config.min_neighbours)
+
+
+def within_one_voxel_of_bounds(keys: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """[N] bool: the voxel lies in the key bounds of `others` grown by one voxel on every side."""
+    if len(others) == 0:
+        return np.zeros(len(keys), bool)
+    return np.all((keys >= others.min(axis=0) - 1) & (keys <= others.max(axis=0) + 1), axis=1)
+
+
+def admit_disputed(keys, candidate, consistent, accepted) -> np.ndarray:
+    """Rule (d)'s second half: `accepted` (over the undisputed candidates) plus the disputed
+    candidates within one voxel of the accepted voxels' bounds."""
+    disputed = candidate & ~consistent
+    if disputed.any() and accepted.any():
+        accepted = accepted.copy()
+        accepted[disputed] = within_one_voxel_of_bounds(keys[disputed], keys[accepted])
     return accepted
+
+
+def accepted_voxels(keys, frames, neighbours, config: ObjectCloudConfig, voxel_size: float, *,
+                    foreign_frames) -> np.ndarray:
+    """[N] bool: the voxels that shape the box (rules (a)-(d) of `kernels.reference.pointcloud`) of a
+    cloud whose voxels are `voxel_size` metres."""
+    candidate = candidate_voxels(frames, neighbours, config)
+    consistent = label_consistent(frames, foreign_frames, config)
+    core = candidate & consistent
+    accepted = np.zeros(len(keys), bool)
+    accepted[core] = large_components(keys[core], config.min_component_fraction,
+                                      min_component_voxels(config, voxel_size))
+    return admit_disputed(keys, candidate, consistent, accepted)
 
 
 def sort_cloud(cloud: VoxelCloud) -> VoxelCloud:
@@ -206,7 +248,7 @@ def sort_cloud(cloud: VoxelCloud) -> VoxelCloud:
     order = np.lexsort((cloud.keys[:, 2], cloud.keys[:, 1], cloud.keys[:, 0]))
     return VoxelCloud(
         cloud.voxel_size, cloud.keys[order], cloud.points[order], cloud.observations[order],
-        cloud.frames[order], cloud.neighbours[order], cloud.accepted[order],
+        cloud.frames[order], cloud.foreign_frames[order], cloud.neighbours[order], cloud.accepted[order],
     )
 
 

@@ -37,6 +37,22 @@ Per frame (`integrate`):
    two frames coincide, which are detached from the object and smaller than it (with 4 blobs of
    3-12 px per frame on the smoke scene a fraction of 0.2 let one seed in 15 through, 0.5 none).
    Consequence: an object gets its first box on the second frame in which it counts.
+   (d) Label vote: every frame, after the points are added, each voxel of every cloud counts the
+   frame as *foreign* if a pixel of valid depth labelled otherwise (another object, the background
+   0) back-projects into it. A voxel whose foreign frames exceed `max_foreign_ratio` (2) times
+   its own frames is *disputed*. Rule (c) labels the undisputed candidates of (a) and (b); a
+   disputed candidate is accepted only if it lies within one voxel of the accepted voxels' key
+   bounds. Noisy masks spill onto a neighbour in some frames (a toy's mask taking a ring of the
+   table around it: its box grew to 2.2x the toy's length); the frames that label that place as
+   the neighbour outvote them, so a spill reaches at most one voxel past the object, while the
+   object's own surface where it touches another (a toy's low end on the table, in voxels that
+   hold the table's surface too, outvoted 60 frames to 8, below a side no frame shows) keeps its
+   layer of voxels. The history before a
+   voxel existed counts too: a voxel created in this frame starts with the largest frame count of
+   the other objects' voxels that hold its point (each at its own voxel size, read after this
+   frame's points are added), so a spill onto a neighbour seen many times before is outvoted at
+   once, before it can grow a box (boxes never shrink). Coarsening keeps the maximum of the
+   merged voxels' foreign frames.
 6. Boxes: the accepted voxel points, mapped to the object frame (x_obj = R x_world + t, identity
    unless set with `set_object_frame`), drive `kernels.host.boxes.grow_boxes`.
 """
@@ -50,7 +66,7 @@ from kernels.common.camera import backproject_with_pixels
 from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_pose
 from kernels.host.boxes import grow_boxes
 from kernels.host.pointcloud import (NEIGHBOUR_OFFSETS, GrowthReport, ObjectBoxes, ObjectCloudConfig, VoxelCloud,
-                                     accepted_voxels, check_object_frame, sort_cloud)
+                                     accepted_voxels, check_object_frame, pack_keys, sort_cloud)
 
 
 EIGHT_NEIGHBOURS = tuple((dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != (0, 0))
@@ -101,6 +117,8 @@ class _Object:
     observations: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     sums: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
     frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    foreign: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    created: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # voxels new in the last _add_points
     neighbours: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -170,14 +188,21 @@ class ReferenceObjectClouds:
                               0.0, depth).astype(np.float32)
         points, flat = backproject_with_pixels(usable, camera, pose)
         ids_of_points = instance.reshape(-1)[flat]
-        coarsened, grew, new_boxes = [], [], []
+        coarsened, grew, new_boxes, added = [], [], [], []
         for instance_id in counted:
             obj = self._objects[self._slot_of_id[int(instance_id)]]
             object_points = points[ids_of_points == instance_id]
             if len(object_points) == 0:
                 continue
+            added.append(obj)
             if self._add_points(obj, object_points):
                 coarsened.append(int(instance_id))
+        if self.config.max_foreign_ratio > 0:
+            for obj in added:
+                self._seed_foreign(obj)
+        self._count_foreign(depth, instance, camera, pose)
+        for obj in added:
+            instance_id = obj.instance_id
             had_box = obj.has_box
             if self._update_box(obj):
                 grew.append(int(instance_id))
@@ -191,6 +216,32 @@ class ReferenceObjectClouds:
         self._frame += 1
         return report
 
+    def _seed_foreign(self, obj: _Object) -> None:
+        """Rule (d): the voxels created in this frame start with the other clouds' frames at their point."""
+        new = np.flatnonzero(obj.created)
+        points = obj.sums[new] / obj.observations[new, None]
+        for other in self._objects:
+            if other is obj or len(other.keys) == 0:
+                continue
+            order = np.argsort(pack_keys(other.keys))
+            packed = pack_keys(other.keys)[order]
+            target = pack_keys(np.floor(points / other.voxel_size).astype(np.int64))
+            position = np.minimum(np.searchsorted(packed, target), len(packed) - 1)
+            found = packed[position] == target
+            obj.foreign[new[found]] = np.maximum(obj.foreign[new[found]], other.frames[order[position[found]]])
+
+    def _count_foreign(self, depth, instance, camera, pose) -> None:
+        """Rule (d): one foreign frame for every voxel that a pixel of another label falls into."""
+        if self.config.max_foreign_ratio <= 0:
+            return
+        points, flat = backproject_with_pixels(depth, camera, pose)
+        labels = instance.reshape(-1)[flat]
+        for obj in self._objects:
+            if len(obj.keys) == 0:
+                continue
+            others = np.floor(points[labels != obj.instance_id] / obj.voxel_size).astype(np.int64)
+            obj.foreign += np.isin(pack_keys(obj.keys), pack_keys(others))
+
     def _add_points(self, obj: _Object, points: np.ndarray) -> bool:
         coarsened = pruned = False
         for _ in range(self.config.max_coarsenings + 2):
@@ -200,8 +251,8 @@ class ReferenceObjectClouds:
                 break
             if not pruned and self.config.min_frames > 1:
                 keep = obj.frames >= self.config.min_frames
-                obj.keys, obj.observations, obj.sums, obj.frames = (
-                    obj.keys[keep], obj.observations[keep], obj.sums[keep], obj.frames[keep])
+                obj.keys, obj.observations, obj.sums, obj.frames, obj.foreign = (
+                    obj.keys[keep], obj.observations[keep], obj.sums[keep], obj.frames[keep], obj.foreign[keep])
                 obj.neighbours = _count_neighbours(obj.keys)
                 pruned = True
                 continue
@@ -212,14 +263,17 @@ class ReferenceObjectClouds:
                 f"object {obj.instance_id}: cloud still exceeds max_voxels after "
                 f"{self.config.max_coarsenings} coarsenings"
             )
+        old_keys = obj.keys
         all_keys = np.concatenate([obj.keys, unique])
-        merged, inverse, (observations, total, frames) = _group(
+        merged, inverse, (observations, total, frames, foreign) = _group(
             all_keys,
             np.concatenate([obj.observations, count]),
             np.concatenate([obj.sums, sums]),
             np.concatenate([obj.frames, np.ones(len(unique), np.int64)]),
+            np.concatenate([obj.foreign, np.zeros(len(unique), np.int64)]),
         )
-        obj.keys, obj.observations, obj.sums, obj.frames = merged, observations, total, frames
+        obj.keys, obj.observations, obj.sums, obj.frames, obj.foreign = merged, observations, total, frames, foreign
+        obj.created = ~np.isin(pack_keys(merged), pack_keys(old_keys))
         obj.neighbours = _count_neighbours(merged)
         return coarsened
 
@@ -231,11 +285,14 @@ class ReferenceObjectClouds:
         keys, inverse, (observations, sums) = _group(obj.keys // 2, obj.observations, obj.sums)
         frames = np.zeros(len(keys), np.int64)
         np.maximum.at(frames, inverse, obj.frames)
-        obj.keys, obj.observations, obj.sums, obj.frames = keys, observations, sums, frames
+        foreign = np.zeros(len(keys), np.int64)
+        np.maximum.at(foreign, inverse, obj.foreign)
+        obj.keys, obj.observations, obj.sums, obj.frames, obj.foreign = keys, observations, sums, frames, foreign
         obj.neighbours = _count_neighbours(keys)
 
     def _accepted(self, obj: _Object) -> np.ndarray:
-        return accepted_voxels(obj.keys, obj.frames, obj.neighbours, self.config, obj.voxel_size)
+        return accepted_voxels(obj.keys, obj.frames, obj.neighbours, self.config, obj.voxel_size,
+                               foreign_frames=obj.foreign)
 
     def _update_box(self, obj: _Object) -> bool:
         accepted = self._accepted(obj)
@@ -276,7 +333,7 @@ class ReferenceObjectClouds:
         obj = self._objects[self._slot(instance_id)]
         return sort_cloud(VoxelCloud(
             obj.voxel_size, obj.keys.copy(), obj.sums / np.maximum(obj.observations, 1)[:, None],
-            obj.observations.copy(), obj.frames.copy(), obj.neighbours.copy(), self._accepted(obj),
+            obj.observations.copy(), obj.frames.copy(), obj.foreign.copy(), obj.neighbours.copy(), self._accepted(obj),
         ))
 
     def boxes(self) -> ObjectBoxes:

@@ -1,7 +1,7 @@
 """Per-object voxel clouds and box growth from masked depth, in Warp (once per frame).
 
-Semantics (pixel counts, voxel clouds, the max_voxels bound by coarsening, the stray-pixel rule
-and box growth) are specified in `kernels.reference.pointcloud` and `kernels.host.boxes`;
+Semantics (pixel counts, voxel clouds, the max_voxels bound by coarsening, the stray-pixel rules,
+the label vote and box growth) are specified in `kernels.reference.pointcloud` and `kernels.host.boxes`;
 `ObjectClouds` here gives the same results as `ReferenceObjectClouds`, with all objects of a frame
 handled in a fixed number of launches.
 
@@ -28,6 +28,9 @@ from kernels.host.pointcloud import (
     ObjectCloudConfig,
     VoxelCloud,
     accepted_voxels,
+    admit_disputed,
+    candidate_voxels,
+    label_consistent,
     min_component_voxels,
     check_object_frame,
     sort_cloud,
@@ -258,6 +261,129 @@ def commit_pending(
 
 
 @wp.kernel
+def stored_key_bounds(
+    table_size: int,
+    keys: wp.array(dtype=wp.int64),
+    observations: wp.array(dtype=wp.int32),
+    key_lower: wp.array(dtype=wp.vec3i),
+    key_upper: wp.array(dtype=wp.vec3i),
+):
+    """Per slot, the bounds of its committed voxel keys (slots without voxels keep lower > upper)."""
+    tid = wp.tid()
+    if keys[tid] == EMPTY or observations[tid] == 0:
+        return
+    ijk = unpack_key(keys[tid])
+    wp.atomic_min(key_lower, tid // table_size, ijk)
+    wp.atomic_max(key_upper, tid // table_size, ijk)
+
+
+@wp.func
+def committed_entry(
+    point: wp.vec3d,
+    slot: int,
+    voxel_size: wp.array(dtype=wp.float64),
+    key_lower: wp.array(dtype=wp.vec3i),
+    key_upper: wp.array(dtype=wp.vec3i),
+    keys: wp.array(dtype=wp.int64),
+    observations: wp.array(dtype=wp.int32),
+    table_size: int,
+) -> int:
+    """Index of the committed voxel of `slot`'s cloud holding `point`, or -1 (the key bounds test
+    first: most points lie far from most clouds)."""
+    size = voxel_size[slot]
+    fi = wp.floor(point[0] / size)
+    fj = wp.floor(point[1] / size)
+    fk = wp.floor(point[2] / size)
+    lower = key_lower[slot]
+    upper = key_upper[slot]
+    if fi < wp.float64(lower[0]) or fi > wp.float64(upper[0]) or fj < wp.float64(lower[1]):
+        return -1
+    if fj > wp.float64(upper[1]) or fk < wp.float64(lower[2]) or fk > wp.float64(upper[2]):
+        return -1
+    index = find_entry(keys, slot * table_size, table_size, int(fi), int(fj), int(fk))
+    if index >= 0:
+        if observations[index] > 0:
+            return index
+    return -1
+
+
+@wp.kernel
+def seed_foreign(
+    slots: wp.array(dtype=wp.int32),
+    table_size: int,
+    epoch: int,
+    slot_count: int,
+    voxel_size: wp.array(dtype=wp.float64),
+    key_lower: wp.array(dtype=wp.vec3i),
+    key_upper: wp.array(dtype=wp.vec3i),
+    keys: wp.array(dtype=wp.int64),
+    observations: wp.array(dtype=wp.int32),
+    frames: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=wp.vec3d),
+    created: wp.array(dtype=wp.int32),
+    foreign: wp.array(dtype=wp.int32),
+):
+    """Rule (d): a voxel created in `epoch` starts with the largest frame count of the other
+    clouds' voxels that hold its point."""
+    tid = wp.tid()
+    own = slots[tid // table_size]
+    index = own * table_size + tid % table_size
+    if keys[index] == EMPTY or created[index] != epoch or observations[index] == 0:
+        return
+    point = sums[index] / wp.float64(observations[index])
+    most = int(0)
+    for slot in range(slot_count):
+        if slot != own:
+            other = committed_entry(point, slot, voxel_size, key_lower, key_upper, keys, observations, table_size)
+            if other >= 0:
+                most = wp.max(most, frames[other])
+    foreign[index] = wp.max(foreign[index], most)
+
+
+@wp.kernel
+def mark_foreign(
+    depth: wp.array2d(dtype=wp.float32),
+    instance: wp.array2d(dtype=wp.int32),
+    slot_of_id: wp.array(dtype=wp.int32),
+    slot_count: int,
+    voxel_size: wp.array(dtype=wp.float64),
+    key_lower: wp.array(dtype=wp.vec3i),
+    key_upper: wp.array(dtype=wp.vec3i),
+    intrinsics: wp.vec4d,
+    rotation: wp.mat33d,
+    translation: wp.vec3d,
+    table_size: int,
+    keys: wp.array(dtype=wp.int64),
+    observations: wp.array(dtype=wp.int32),
+    foreign_pending: wp.array(dtype=wp.int32),
+):
+    """Rule (d) of the reference: flag every committed voxel of another object's cloud that this
+    pixel (valid depth, any label) falls into; the flags become one foreign frame at commit."""
+    v, u = wp.tid()
+    z = wp.float64(depth[v, u])
+    if z <= wp.float64(0.0):
+        return
+    label = instance[v, u]
+    own = int(-1)
+    if label > 0:
+        own = slot_of_id[label]
+    point = backproject_pixel(u, v, z, intrinsics, rotation, translation)
+    for slot in range(slot_count):
+        if slot != own:
+            index = committed_entry(point, slot, voxel_size, key_lower, key_upper, keys, observations, table_size)
+            if index >= 0:
+                foreign_pending[index] = 1
+
+
+@wp.kernel
+def commit_foreign(foreign_pending: wp.array(dtype=wp.int32), foreign: wp.array(dtype=wp.int32)):
+    tid = wp.tid()
+    if foreign_pending[tid] != 0:
+        foreign[tid] = foreign[tid] + 1
+        foreign_pending[tid] = 0
+
+
+@wp.kernel
 def count_new_neighbours(
     slots: wp.array(dtype=wp.int32),
     table_size: int,
@@ -295,6 +421,8 @@ def clear_slots(
     keys: wp.array(dtype=wp.int64),
     observations: wp.array(dtype=wp.int32),
     frames: wp.array(dtype=wp.int32),
+    foreign: wp.array(dtype=wp.int32),
+    foreign_pending: wp.array(dtype=wp.int32),
     sums: wp.array(dtype=wp.vec3d),
     pending: wp.array(dtype=wp.int32),
     pending_sums: wp.array(dtype=wp.vec3d),
@@ -312,6 +440,8 @@ def clear_slots(
     keys[index] = EMPTY
     observations[index] = 0
     frames[index] = 0
+    foreign[index] = 0
+    foreign_pending[index] = 0
     sums[index] = wp.vec3d()
     pending[index] = 0
     pending_sums[index] = wp.vec3d()
@@ -334,12 +464,14 @@ def reinsert_coarser(
     old_keys: wp.array(dtype=wp.int64),
     old_observations: wp.array(dtype=wp.int32),
     old_frames: wp.array(dtype=wp.int32),
+    old_foreign: wp.array(dtype=wp.int32),
     old_sums: wp.array(dtype=wp.vec3d),
     keys: wp.array(dtype=wp.int64),
     occupied: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
     observations: wp.array(dtype=wp.int32),
     frames: wp.array(dtype=wp.int32),
+    foreign: wp.array(dtype=wp.int32),
     sums: wp.array(dtype=wp.vec3d),
     created: wp.array(dtype=wp.int32),
 ):
@@ -362,6 +494,7 @@ def reinsert_coarser(
     wp.atomic_add(observations, target, count)
     wp.atomic_add(sums, target, old_sums[index])
     wp.atomic_max(frames, target, old_frames[index])
+    wp.atomic_max(foreign, target, old_foreign[index])
     created[target] = epoch
 
 
@@ -404,11 +537,13 @@ def gather_tables(
     keys: wp.array(dtype=wp.int64),
     observations: wp.array(dtype=wp.int32),
     frames: wp.array(dtype=wp.int32),
+    foreign: wp.array(dtype=wp.int32),
     neighbours: wp.array(dtype=wp.int32),
     sums: wp.array(dtype=wp.vec3d),
     out_keys: wp.array(dtype=wp.int64),
     out_observations: wp.array(dtype=wp.int32),
     out_frames: wp.array(dtype=wp.int32),
+    out_foreign: wp.array(dtype=wp.int32),
     out_neighbours: wp.array(dtype=wp.int32),
     out_sums: wp.array(dtype=wp.vec3d),
 ):
@@ -418,6 +553,7 @@ def gather_tables(
     out_keys[tid] = keys[index]
     out_observations[tid] = observations[index]
     out_frames[tid] = frames[index]
+    out_foreign[tid] = foreign[index]
     out_neighbours[tid] = neighbours[index]
     out_sums[tid] = sums[index]
 
@@ -426,6 +562,8 @@ _TABLE_FIELDS = {
     "keys": wp.int64,
     "observations": wp.int32,
     "frames": wp.int32,
+    "foreign": wp.int32,
+    "foreign_pending": wp.int32,
     "sums": wp.vec3d,
     "pending": wp.int32,
     "pending_sums": wp.vec3d,
@@ -442,7 +580,11 @@ _SLOT_FIELDS = {
     "lower": wp.vec3d,
     "upper": wp.vec3d,
     "accepted_count": wp.int32,
+    "key_lower": wp.vec3i,
+    "key_upper": wp.vec3i,
 }
+_ADDED_FIELDS = ("foreign", "foreign_pending", "key_lower", "key_upper")
+"""Fields newer than the first checkpoints: absent in an older checkpoint, they start at zero."""
 
 
 DENSE_LOOKUP_CELLS = 1 << 23
@@ -452,17 +594,17 @@ DENSE_LOOKUP_CELLS = 1 << 23
 def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray]:
     """`kernels.host.pointcloud.accepted_voxels` of several clouds at once.
 
-    parts: [(keys [N, 3] int64, frames [N], neighbours [N], voxel size m), ...]. The candidates of every cloud
+    parts: [(keys [N, 3] int64, frames [N], foreign frames [N], neighbours [N], voxel size m), ...]. The candidates of every cloud
     are shifted apart (relative keys, then consecutive x ranges with a gap of 2 voxels) so no
     26-neighbourhood joins two clouds, labelled in one union-find, and compared with the largest
     component of their own cloud: the same flags as one reference call per cloud, with the numpy
     overhead paid once. Falls back to per-cloud calls if the shifted keys would not fit the key
     range.
     """
-    candidates = [(frames >= config.min_frames) & (neighbours >= config.min_neighbours)
-                  for _, frames, neighbours, _ in parts]
+    candidates = [candidate_voxels(frames, neighbours, config) & label_consistent(frames, foreign, config)
+                  for _, frames, foreign, neighbours, _ in parts]
     shifted, owner, start = [], [], 0
-    for index, ((keys, _, _, _), candidate) in enumerate(zip(parts, candidates)):
+    for index, ((keys, _, _, _, _), candidate) in enumerate(zip(parts, candidates)):
         keys = keys[candidate]
         if len(keys) == 0:
             continue
@@ -474,22 +616,24 @@ def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray
             break
         shifted.append(relative)
         owner.append(np.full(len(keys), index))
-    results = [np.zeros(len(keys), bool) for keys, _, _, _ in parts]
-    if not shifted:
+    results = [np.zeros(len(keys), bool) for keys, _, _, _, _ in parts]
+    if not shifted:  # no undisputed candidate anywhere, so nothing for a disputed one to join
         return results
     shifted, owner = np.concatenate(shifted), np.concatenate(owner)
     if start >= KEY_OFFSET - 2 or shifted[:, 1:].max() >= KEY_OFFSET - 2 or config.min_component_fraction <= 0:
-        return [accepted_voxels(keys, frames, neighbours, config, voxel_size)
-                for keys, frames, neighbours, voxel_size in parts]
+        return [accepted_voxels(keys, frames, neighbours, config, voxel_size, foreign_frames=foreign)
+                for keys, frames, foreign, neighbours, voxel_size in parts]
     root = component_roots(shifted)
     sizes = np.bincount(root, minlength=len(root))[root]
     largest = np.zeros(len(parts), np.int64)
     np.maximum.at(largest, owner, sizes)
-    min_voxels = np.array([min_component_voxels(config, voxel_size) for _, _, _, voxel_size in parts])
+    min_voxels = np.array([min_component_voxels(config, voxel_size) for _, _, _, _, voxel_size in parts])
     flags = (sizes >= config.min_component_fraction * largest[owner]) | (sizes >= min_voxels[owner])
     for index, candidate in enumerate(candidates):
         results[index][candidate] = flags[owner == index]
-    return results
+    return [admit_disputed(keys, candidate_voxels(frames, neighbours, config), label_consistent(frames, foreign, config),
+                           accepted)
+            for (keys, frames, foreign, neighbours, _), accepted in zip(parts, results)]
 
 
 def component_roots(keys: np.ndarray) -> np.ndarray:
@@ -634,15 +778,16 @@ class ObjectClouds:
         report = GrowthReport(self._frame, pixel_counts, counted, np.zeros(0, np.int64),
                               np.zeros(0, np.int64), np.zeros(0, np.int64))
         self._frame += 1
+        depth_array, instance_array = self._frame_arrays(depth, instance)
+        rotation, translation = pose_arguments(pose)
         if len(counted) == 0:
+            self._count_foreign(depth_array, instance_array, camera, rotation, translation)
             return report
 
         slots = self._slot_of_id_host[counted]
         active = np.zeros(self._slot_capacity, np.int32)
         active[slots] = 1
-        depth_array, instance_array = self._frame_arrays(depth, instance)
         behind_edge = self._behind_own_edge(depth_array, instance_array)
-        rotation, translation = pose_arguments(pose)
         coarsened = np.zeros(self._slot_capacity, bool)
         pruned = np.zeros(self._slot_capacity, bool)
         self._out_of_range.zero_()
@@ -687,6 +832,7 @@ class ObjectClouds:
                           self.observations, self.frames, self.sums, self.created])
         wp.launch(count_new_neighbours, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self._epoch, self.keys, self.created, self.neighbours])
+        self._count_foreign(depth_array, instance_array, camera, rotation, translation, slot_list)
         grew = self._update_boxes(slots)
         ids = self.instance_ids
         report.grew = np.sort(ids[slots[grew[0]]])
@@ -694,26 +840,50 @@ class ObjectClouds:
         report.coarsened = np.sort(ids[np.flatnonzero(coarsened)])
         return report
 
+    def _count_foreign(self, depth: wp.array, instance: wp.array, camera, rotation, translation,
+                       committed: wp.array | None = None) -> None:
+        """Rule (d): the voxels the `committed` slots created in this frame start with the other
+        clouds' frames at their point; then one foreign frame for every committed voxel that a
+        pixel of another label falls into, over every cloud (counted in this frame or not)."""
+        slot_count = len(self._instance_ids)
+        if self.config.max_foreign_ratio <= 0 or slot_count == 0:
+            return
+        self.key_lower.fill_(wp.vec3i(KEY_OFFSET, KEY_OFFSET, KEY_OFFSET))
+        self.key_upper.fill_(wp.vec3i(-KEY_OFFSET, -KEY_OFFSET, -KEY_OFFSET))
+        size = slot_count * self.table_size
+        wp.launch(stored_key_bounds, dim=size, device=self.device,
+                  inputs=[self.table_size, self.keys, self.observations, self.key_lower, self.key_upper])
+        if committed is not None:
+            wp.launch(seed_foreign, dim=committed.shape[0] * self.table_size, device=self.device,
+                      inputs=[committed, self.table_size, self._epoch, slot_count, self.voxel_size, self.key_lower,
+                              self.key_upper, self.keys, self.observations, self.frames, self.sums, self.created,
+                              self.foreign])
+        wp.launch(mark_foreign, dim=depth.shape, device=self.device,
+                  inputs=[depth, instance, self.slot_of_id, slot_count, self.voxel_size, self.key_lower,
+                          self.key_upper, intrinsics_argument(camera), rotation, translation, self.table_size,
+                          self.keys, self.observations, self.foreign_pending])
+        wp.launch(commit_foreign, dim=size, device=self.device, inputs=[self.foreign_pending, self.foreign])
+
     def _rebuild(self, slots: np.ndarray, halve: bool, keep_unconfirmed: bool = False) -> None:
         """Drop this frame's pending points and, unless halve or keep_unconfirmed, the voxels seen in
         fewer than min_frames frames; with halve, merge into voxels twice as large."""
         if self._scratch is None:
             self._scratch = {name: wp.empty_like(getattr(self, name))
-                             for name in ("keys", "observations", "frames", "sums")}
+                             for name in ("keys", "observations", "frames", "foreign", "sums")}
         for name, array in self._scratch.items():
             wp.copy(array, getattr(self, name))
         slot_list = self._slot_list(slots)
         dim = len(slots) * self.table_size
         wp.launch(clear_slots, dim=dim, device=self.device,
-                  inputs=[slot_list, self.table_size, self.keys, self.observations, self.frames, self.sums,
-                          self.pending, self.pending_sums, self.neighbours, self.created, self.occupied,
+                  inputs=[slot_list, self.table_size, self.keys, self.observations, self.frames, self.foreign,
+                          self.foreign_pending, self.sums, self.pending, self.pending_sums, self.neighbours, self.created, self.occupied,
                           self.overflow, self.voxel_size, 2.0 if halve else 1.0])
         self._epoch += 1
         wp.launch(reinsert_coarser, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self.config.max_voxels, self._epoch, int(halve),
                           0 if halve or keep_unconfirmed else self.config.min_frames, self._scratch["keys"], self._scratch["observations"], self._scratch["frames"],
-                          self._scratch["sums"], self.keys, self.occupied, self.overflow, self.observations,
-                          self.frames, self.sums, self.created])
+                          self._scratch["foreign"], self._scratch["sums"], self.keys, self.occupied, self.overflow,
+                          self.observations, self.frames, self.foreign, self.sums, self.created])
         wp.launch(count_new_neighbours, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self._epoch, self.keys, self.created, self.neighbours])
         if halve:
@@ -732,8 +902,8 @@ class ObjectClouds:
 
     def _update_boxes(self, slots: np.ndarray):
         # The device bounds cover every voxel passing rules (a) and (b); when they fit the box, so
-        # does the subset passing (c), so the host-side component rule runs only for objects whose
-        # box is about to grow (rare, thanks to the margin).
+        # does the subset passing (c) and (d), so the host-side component rule and label vote run
+        # only for objects whose box is about to grow (rare, thanks to the margin).
         points_lower, points_upper, has_points = self._accepted_bounds(slots)
         had_box = self._has_box[slots].copy()
         arguments = (self._lower[slots], self._upper[slots], self._tight_lower[slots], self._tight_upper[slots],
@@ -771,7 +941,12 @@ class ObjectClouds:
             raise ValueError(f"checkpoint cloud table size {table_size} != {self.table_size}: "
                              f"the run's max_voxels setting changed")
         for name, dtype in {**_TABLE_FIELDS, **_SLOT_FIELDS}.items():
-            setattr(self, name, wp.array(state[f"device_{name}"], dtype=dtype, device=self.device))
+            key = f"device_{name}"
+            if key not in state and name in _ADDED_FIELDS:
+                length = capacity * (self.table_size if name in _TABLE_FIELDS else 1)
+                setattr(self, name, wp.zeros(length, dtype=dtype, device=self.device))
+                continue
+            setattr(self, name, wp.array(state[key], dtype=dtype, device=self.device))
         for name in self._HOST_STATE:
             setattr(self, name, np.array(state[f"host_{name}"]))
         self._instance_ids = [int(i) for i in state["host__instance_ids"]]
@@ -823,8 +998,9 @@ class ObjectClouds:
         gathered = self._gather_scratch(size)
         wp.launch(gather_tables, dim=size, device=self.device,
                   inputs=[self._slot_list(slots), self.table_size, self.keys, self.observations, self.frames,
-                          self.neighbours, self.sums, *gathered])
-        keys_all, observations_all, frames_all, neighbours_all, sums_all = (array[:size].numpy() for array in gathered)
+                          self.foreign, self.neighbours, self.sums, *gathered])
+        keys_all, observations_all, frames_all, foreign_all, neighbours_all, sums_all = (
+            array[:size].numpy() for array in gathered)
         parts = []
         for position, slot in enumerate(slots):
             part = slice(position * self.table_size, (position + 1) * self.table_size)
@@ -835,18 +1011,19 @@ class ObjectClouds:
             mask = (1 << KEY_BITS) - 1
             ijk = (np.stack([(keys >> (KEY_BITS * axis)) & mask for axis in range(3)], axis=1) - KEY_OFFSET)
             parts.append((int(slot), ijk.astype(np.int64), points, observations,
-                          frames_all[part][used].astype(np.int64), neighbours_all[part][used].astype(np.int64)))
-        accepted = accepted_voxels_batched([(ijk, frames, neighbours, float(self._voxel_size[slot]))
-                                            for slot, ijk, _, _, frames, neighbours in parts], self.config)
-        return [VoxelCloud(float(self._voxel_size[slot]), ijk, points, observations, frames, neighbours, flags)
-                for (slot, ijk, points, observations, frames, neighbours), flags in zip(parts, accepted)]
+                          frames_all[part][used].astype(np.int64), foreign_all[part][used].astype(np.int64),
+                          neighbours_all[part][used].astype(np.int64)))
+        accepted = accepted_voxels_batched([(ijk, frames, foreign, neighbours, float(self._voxel_size[slot]))
+                                            for slot, ijk, _, _, frames, foreign, neighbours in parts], self.config)
+        return [VoxelCloud(float(self._voxel_size[slot]), ijk, points, observations, frames, foreign, neighbours, flags)
+                for (slot, ijk, points, observations, frames, foreign, neighbours), flags in zip(parts, accepted)]
 
     def _gather_scratch(self, size: int):
         current = getattr(self, "_gathered", None)
         if current is None or current[0].shape[0] < size:
             capacity = max(size, 2 * (0 if current is None else current[0].shape[0]))
             current = tuple(wp.empty(capacity, dtype=dtype, device=self.device)
-                            for dtype in (wp.int64, wp.int32, wp.int32, wp.int32, wp.vec3d))
+                            for dtype in (wp.int64, wp.int32, wp.int32, wp.int32, wp.int32, wp.vec3d))
             self._gathered = current
         return current
 
@@ -857,13 +1034,16 @@ class ObjectClouds:
         used = (keys != -1) & (observations > 0)
         keys, observations = keys[used], observations[used]
         frames = self.frames[part].numpy()[used].astype(np.int64)
+        foreign = self.foreign[part].numpy()[used].astype(np.int64)
         neighbours = self.neighbours[part].numpy()[used].astype(np.int64)
         points = self.sums[part].numpy()[used] / observations[:, None]
         mask = (1 << KEY_BITS) - 1
         ijk = np.stack([(keys >> (KEY_BITS * axis)) & mask for axis in range(3)], axis=1) - KEY_OFFSET
         ijk = ijk.astype(np.int64)
-        accepted = accepted_voxels(ijk, frames, neighbours, self.config, float(self._voxel_size[slot]))
-        return VoxelCloud(float(self._voxel_size[slot]), ijk, points, observations, frames, neighbours, accepted)
+        accepted = accepted_voxels(ijk, frames, neighbours, self.config, float(self._voxel_size[slot]),
+                                   foreign_frames=foreign)
+        return VoxelCloud(float(self._voxel_size[slot]), ijk, points, observations, frames, foreign, neighbours,
+                          accepted)
 
     def boxes(self) -> ObjectBoxes:
         """All boxes in slot order (object frame; NaN where an object has no box yet)."""

@@ -85,7 +85,7 @@ def test_new_sections_are_validated(overrides, message):
 
 def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
     default, faithful = load_config(preset="fast"), load_config(preset="fast+paper-faithful")
-    assert (default.meshing.clip_region, default.meshing.min_component_area_frac) == ("observed", 0.0)
+    assert (default.meshing.clip_region, default.meshing.min_component_area_frac) == ("box", 0.0)
     assert (faithful.meshing.clip_region, faithful.meshing.min_component_area_frac) == ("cube", 0.0)
     assert default.meshing.carve_free_space and not faithful.meshing.carve_free_space
     assert (default.model.larger_base_resolutions, faithful.model.larger_base_resolutions) == ((32, 48), ())

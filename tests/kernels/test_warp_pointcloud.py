@@ -46,7 +46,7 @@ def assert_same(warp_clouds: ObjectClouds, reference: ReferenceObjectClouds):
         ours, expected = warp_clouds.cloud(instance_id), reference.cloud(instance_id)
         assert ours.voxel_size == expected.voxel_size
         np.testing.assert_array_equal(ours.keys, expected.keys)
-        for name in ("observations", "frames", "neighbours", "accepted"):
+        for name in ("observations", "frames", "foreign_frames", "neighbours", "accepted"):
             np.testing.assert_array_equal(getattr(ours, name), getattr(expected, name), err_msg=name)
         np.testing.assert_allclose(ours.points, expected.points, rtol=0, atol=1e-12)
     ours, expected = warp_clouds.boxes(), reference.boxes()
@@ -68,6 +68,9 @@ def assert_same_report(ours, expected):
     ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=300, min_growth_pixels=60),
     # edges every few pixels, seen across the frames' holes
     ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=50, edge_jump=0.02, edge_gap=3),
+    # a strict label vote, and none
+    ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=50, max_foreign_ratio=0.5),
+    ObjectCloudConfig(voxel_size=0.02, max_voxels=64, min_mask_pixels=100, max_foreign_ratio=0.0),
 ])
 def test_matches_reference_on_random_frames(backend, config):
     rng = np.random.default_rng(1)
@@ -82,6 +85,11 @@ def test_matches_reference_on_random_frames(backend, config):
         coarsened += len(report.coarsened)
     assert_same(clouds, reference)
     assert len(clouds.instance_ids) >= 3
+    foreign = np.concatenate([clouds.cloud(i).foreign_frames for i in clouds.instance_ids])
+    if config.max_foreign_ratio > 0:
+        assert foreign.any()  # the vote was exercised (pixels of other ids over the same places)
+    else:
+        assert not foreign.any()
     if config.max_voxels == 64:
         assert coarsened > 0  # the bound was exercised
         assert all(len(clouds.cloud(i).keys) <= 64 for i in clouds.instance_ids)
@@ -144,6 +152,84 @@ def test_own_edge_band_looks_across_the_depth_a_sensor_lost_at_the_edge(backend)
             ours = clouds._behind_own_edge(wp.array(frame, dtype=wp.float32, device=clouds.device),
                                            wp.array(instance, dtype=wp.int32, device=clouds.device)).numpy()
             np.testing.assert_array_equal(ours != 0, behind_own_edge(frame, instance, 2, 0.05, gap=gap))
+
+
+def spill_onto_the_table(spill: bool):
+    """A block (id 1, 2 cm proud of the table: no depth edge) on a table (id 2) seen from 1 m;
+    with `spill` the block's mask also covers 8 columns of the table to its right (13 cm)."""
+    depth = np.full((48, 64), 1.0, np.float32)
+    instance = np.full((48, 64), 2, np.int32)
+    depth[18:30, 26:38] = 0.98
+    instance[18:30, 26:38] = 1
+    if spill:
+        instance[18:30, 38:46] = 1
+    return depth, instance
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_the_label_vote_keeps_a_spilled_mask_out_of_the_box(backend):
+    """Rule (d): six frames label the table, then two label a strip of it as the block. The strip's
+    voxels start with the table's frames there and stay outvoted, so the block's box keeps to the
+    block and one voxel past it; without the vote the box takes in the strip. Warp matches its
+    twin throughout."""
+    frames = [spill_onto_the_table(spill=index in (6, 7)) for index in range(10)]
+    pose = np.eye(4)
+    widths = {}
+    for ratio in (0.0, 2.0):
+        config = ObjectCloudConfig(max_foreign_ratio=ratio)
+        clouds, reference = ObjectClouds(config, device(backend)), ReferenceObjectClouds(config)
+        for depth, instance in frames:
+            assert_same_report(clouds.integrate(depth, instance, INTRINSICS, pose),
+                               reference.integrate(depth, instance, INTRINSICS, pose))
+        assert_same(clouds, reference)
+        boxes = clouds.boxes()
+        slot = list(boxes.instance_ids).index(1)
+        widths[ratio] = boxes.upper[slot, 0] - boxes.lower[slot, 0]
+        strip = clouds.cloud(1)
+        in_strip = strip.points[:, 0] > (37.5 - INTRINSICS["cx"]) / INTRINSICS["fx"]
+        assert in_strip.sum() >= 8 and (strip.frames[in_strip] == 2).all()
+        if ratio > 0:
+            # outvoted; only the strip's first layer, next to the block, joins it
+            assert (strip.foreign_frames[in_strip] >= 6).all()
+            beyond_one_layer = strip.keys[:, 0] > strip.keys[~in_strip, 0].max() + 1
+            assert (beyond_one_layer & in_strip).sum() >= 8 and not strip.accepted[beyond_one_layer].any()
+    block = 12 / INTRINSICS["fx"] * 0.98  # 19.6 cm
+    assert widths[0.0] > block + 0.12  # the strip is in the box
+    assert widths[2.0] < 1.25 * block  # the block and the growth margin only
+
+
+def test_a_checkpoint_resumes_the_vote_and_one_without_it_loads():
+    """state_dict carries the foreign counts, so a resumed cloud integrates like one never stopped;
+    a state written before the label vote existed loads with zero foreign frames."""
+    rng = np.random.default_rng(3)
+    config = ObjectCloudConfig(max_foreign_ratio=0.5)
+    frames = [(random_frame(rng), random_pose(rng)) for _ in range(4)]
+    whole = ObjectClouds(config, device("cpu"))
+    for (depth, instance), pose in frames:
+        whole.integrate(depth, instance, INTRINSICS, pose)
+    first = ObjectClouds(config, device("cpu"))
+    for (depth, instance), pose in frames[:2]:
+        first.integrate(depth, instance, INTRINSICS, pose)
+    state = first.state_dict()
+    resumed = ObjectClouds(config, device("cpu"))
+    resumed.load_state_dict(state)
+    for (depth, instance), pose in frames[2:]:
+        resumed.integrate(depth, instance, INTRINSICS, pose)
+    for instance_id in whole.instance_ids:
+        for name in ("keys", "frames", "foreign_frames", "accepted"):
+            np.testing.assert_array_equal(getattr(resumed.cloud(instance_id), name),
+                                          getattr(whole.cloud(instance_id), name), err_msg=name)
+    assert any(first.cloud(i).foreign_frames.any() for i in first.instance_ids)
+    older = {key: value for key, value in state.items()
+             if key not in {f"device_{name}" for name in ("foreign", "foreign_pending", "key_lower", "key_upper")}}
+    legacy = ObjectClouds(config, device("cpu"))
+    legacy.load_state_dict(older)
+    for instance_id in first.instance_ids:
+        cloud = legacy.cloud(instance_id)
+        np.testing.assert_array_equal(cloud.keys, first.cloud(instance_id).keys)
+        assert not cloud.foreign_frames.any()
+    (depth, instance), pose = frames[2]
+    legacy.integrate(depth, instance, INTRINSICS, pose)
 
 
 @pytest.mark.parametrize("backend", backends())
@@ -340,16 +426,16 @@ def test_mask_noise_does_not_grow_boxes(smoke, noise_name):
 
 @pytest.mark.parametrize("dense", [True, False])
 def test_batched_acceptance_matches_one_reference_call_per_cloud(dense, monkeypatch):
-    """Rule (c) of several clouds labelled together gives each cloud's reference flags (both the
+    """Rules (c) and (d) of several clouds labelled together give each cloud's reference flags (both the
     dense-volume and the sorted-search neighbour look-ups)."""
     import kernels.warp.pointcloud as pointcloud
-    from kernels.host.pointcloud import accepted_voxels
+    from kernels.host.pointcloud import accepted_voxels, candidate_voxels, within_one_voxel_of_bounds
 
     if not dense:
         monkeypatch.setattr(pointcloud, "DENSE_LOOKUP_CELLS", 0)
     rng = np.random.default_rng(5)
     config = ObjectCloudConfig()
-    parts = [(np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 0.01)]
+    parts = [(np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 0.01)]
     for index in range(12):
         # a main blob, a smaller detached one and scattered voxels, at a random place
         blobs = [rng.integers(0, 6, (rng.integers(20, 120), 3)), rng.integers(0, 3, (rng.integers(1, 20), 3)) + 9,
@@ -357,14 +443,24 @@ def test_batched_acceptance_matches_one_reference_call_per_cloud(dense, monkeypa
         keys = np.unique(np.concatenate(blobs), axis=0) + rng.integers(-500, 500, 3)
         # coarsened clouds (0.08 m voxels): 4 voxels hold the 0.02 m^2 that admit any component
         voxel_size = (0.01, 0.08)[index % 2]
-        parts.append((keys.astype(np.int64), rng.integers(1, 4, len(keys)), rng.integers(0, 3, len(keys)), voxel_size))
+        frames = rng.integers(1, 4, len(keys))
+        parts.append((keys.astype(np.int64), frames, rng.integers(0, 8, len(keys)), rng.integers(0, 3, len(keys)),
+                      voxel_size))
     got = pointcloud.accepted_voxels_batched(parts, config)
-    for (keys, frames, neighbours, voxel_size), flags in zip(parts, got):
-        np.testing.assert_array_equal(flags, accepted_voxels(keys, frames, neighbours, config, voxel_size))
+    admitted_disputed = rejected_disputed = 0
+    for (keys, frames, foreign, neighbours, voxel_size), flags in zip(parts, got):
+        np.testing.assert_array_equal(flags, accepted_voxels(keys, frames, neighbours, config, voxel_size,
+                                                             foreign_frames=foreign))
+        disputed = foreign > config.max_foreign_ratio * frames
+        assert within_one_voxel_of_bounds(keys[flags & disputed], keys[flags & ~disputed]).all()
+        admitted_disputed += int((flags & disputed).sum())
+        rejected_disputed += int((candidate_voxels(frames, neighbours, config) & disputed & ~flags).sum())
+    assert admitted_disputed > 0 and rejected_disputed > 0  # rule (d) acted both ways
     assert sum(flags.sum() for flags in got) > 100
     fraction_only = dataclasses.replace(config, min_component_area=0.0)
-    admitted_by_area = sum(int((flags & ~accepted_voxels(keys, frames, neighbours, fraction_only, voxel_size)).sum())
-                           for (keys, frames, neighbours, voxel_size), flags in zip(parts, got))
+    admitted_by_area = sum(int((flags & ~accepted_voxels(keys, frames, neighbours, fraction_only, voxel_size,
+                                                         foreign_frames=foreign)).sum())
+                           for (keys, frames, foreign, neighbours, voxel_size), flags in zip(parts, got))
     assert admitted_by_area > 0  # the area rule acted on some detached component
 
 
@@ -377,10 +473,12 @@ def test_a_large_detached_part_reaches_the_box_and_strays_do_not():
     seat = body[:250] + [0, 0, 40]  # 250 voxels = 0.025 m^2 at 1 cm, 28 % of the body
     stray = body[:40] + [0, 0, 80]  # 40 voxels = 0.004 m^2
     keys = np.concatenate([body, seat, stray]).astype(np.int64)
-    frames, neighbours = np.full(len(keys), 3), np.full(len(keys), 5)
-    flags = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(), 0.01)
+    frames, neighbours, foreign = np.full(len(keys), 3), np.full(len(keys), 5), np.zeros(len(keys), np.int64)
+    flags = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(), 0.01, foreign_frames=foreign)
     assert flags[:1150].all() and not flags[1150:].any()
-    fraction_only = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(min_component_area=0.0), 0.01)
+    fraction_only = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(min_component_area=0.0), 0.01,
+                                    foreign_frames=foreign)
     assert fraction_only[:900].all() and not fraction_only[900:].any()
-    coarse = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(), 0.04)  # 40 voxels hold 0.064 m^2
+    coarse = accepted_voxels(keys, frames, neighbours, ObjectCloudConfig(), 0.04,
+                             foreign_frames=foreign)  # 40 voxels hold 0.064 m^2
     assert coarse.all()
