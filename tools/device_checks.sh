@@ -146,7 +146,10 @@ for spec in (ModelSpec(), BackgroundConfig().spec(ModelSpec())):
     tests/kernels/test_warp_reprojection.py -k "matches_reference or sphere" >"$logs/tests_warp.txt" 2>&1 &
 }
 decide_pass() {  # the training pass the rest of this machine's visit uses (kept in /tmp for later calls)
-  if grep -q "ERROR SUMMARY: 0 errors" "$logs/memcheck_fused.txt" && grep -q " passed" "$logs/memcheck_fused.txt" \
+  # The fused pass passed none of the end-to-end runs on CUDA (FUSED_CUDA_FAULT in
+  # kernels/taichi/field/build.py): only TRY_FUSED=1 lets its passing unit tests select it.
+  if [ "${TRY_FUSED:-0}" = 1 ] && grep -q "ERROR SUMMARY: 0 errors" "$logs/memcheck_fused.txt" \
+     && grep -q " passed" "$logs/memcheck_fused.txt" \
      && ! grep -q "failed" "$logs/memcheck_fused.txt" && grep -q " passed" "$logs/tests_fused_cuda_f64.txt" \
      && ! grep -q "failed" "$logs/tests_fused_cuda_f64.txt"; then
     echo fused >/tmp/priormap_training_pass
@@ -154,7 +157,7 @@ decide_pass() {  # the training pass the rest of this machine's visit uses (kept
     echo staged >/tmp/priormap_training_pass
   fi
   export PRIORMAP_TRAINING_PASS=$(cat /tmp/priormap_training_pass)
-  note "training pass for the rest of the visit: $PRIORMAP_TRAINING_PASS (fused only if its CUDA tests and memcheck pass)"
+  note "training pass for the rest of the visit: $PRIORMAP_TRAINING_PASS (fused only with TRY_FUSED=1 and its CUDA tests and memcheck passing)"
 }
 FUSED_SHAPES=${FUSED_SHAPES-"128x4 64x2 96x5"}
 MAPPER_OBJECTS=${MAPPER_OBJECTS-"50 10"}

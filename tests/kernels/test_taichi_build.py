@@ -70,3 +70,22 @@ def test_vmap_size_mlp_defaults_to_the_staged_pass():
     wide = ModelSpec(encoding="frequency", geometry_hidden=(128, 128, 128, 128), color_hidden=(128, 128))
     assert _default_pass(wide, ti.f32, "cpu", FusedOptions(64, 4)) == (False, None)
     assert _default_pass(SPEC, ti.f32, "cpu", FusedOptions(64, 4)) == (True, None)
+
+
+def test_cuda_trains_with_the_staged_pass_unless_the_fused_one_is_asked_for(monkeypatch):
+    """The fused pass faulted on CUDA end to end (FUSED_CUDA_FAULT): CUDA's default is the staged
+    pass, with the reason; $PRIORMAP_TRAINING_PASS=fused still selects it where it fits."""
+    from kernels.taichi import runtime
+    from kernels.taichi.field.build import FUSED_CUDA_FAULT, TRAINING_PASS_VARIABLE, _default_pass
+    from kernels.taichi.field.fused import FusedOptions
+
+    monkeypatch.delenv(TRAINING_PASS_VARIABLE, raising=False)
+    assert _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (False, FUSED_CUDA_FAULT)
+    h100 = runtime.CudaLimits("H100-like", multiprocessors=132, shared_per_block_optin=227 * 1024,
+                              shared_per_multiprocessor=228 * 1024, reserved_shared_per_block=1024,
+                              threads_per_multiprocessor=2048, blocks_per_multiprocessor=32)
+    monkeypatch.setattr(runtime, "cuda_limits", lambda: h100)
+    monkeypatch.setenv(TRAINING_PASS_VARIABLE, "fused")
+    assert _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (True, None)
+    monkeypatch.setenv(TRAINING_PASS_VARIABLE, "staged")
+    assert _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (False, None)

@@ -1,4 +1,6 @@
-"""The fused training pass (the default for object-size MLPs; on CUDA where its block plan fits).
+"""The fused training pass (the default for object-size MLPs on the CPU; on CUDA only on request,
+`$PRIORMAP_TRAINING_PASS=fused`, where its block plan fits: end to end it writes shared memory out
+of bounds there, `kernels.taichi.field.build.FUSED_CUDA_FAULT`).
 
 A launch has `blocks` blocks of `threads` threads; the batch's work items (chunks of `rays` rays
 of one object, 56 samples by default) are cut into `blocks` contiguous ranges of equal length, so
