@@ -208,11 +208,12 @@ class ObjectConfig:
     the fraction alone): a large part seen apart from the rest of the object (a chair's seat) is
     no stray."""
     cloud_max_foreign_ratio: float = 2.0
-    """A voxel reaches the box (and the mesh's observed region) only if the frames in which a pixel
-    labelled otherwise (another object, the background) fell into it are at most this multiple of
-    the frames that saw it under the object's id (0 = off): noisy masks that spill onto a
-    neighbour in some frames are outvoted by the frames that label the place correctly
-    (docs/quality.md, Noisy masks: the label vote)."""
+    """A voxel is disputed when the frames in which a pixel labelled otherwise (another object, the
+    background) fell into it exceed this multiple of the frames that saw it under the object's id
+    (0 = off); a disputed voxel shapes the box only within one voxel of the undisputed ones, and
+    the 'observed' mesh region not at all: noisy masks that spill onto a neighbour in some frames
+    are outvoted by the frames that label the place correctly (docs/quality.md, Noisy masks: the
+    label vote)."""
 
     def cloud(self):
         """Settings of the objects' voxel clouds and boxes (kernels.warp.pointcloud)."""

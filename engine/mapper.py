@@ -31,8 +31,8 @@ from engine.preprocess import background_by_class, clean_frame
 from engine.priors import ObjectPriors, load_entries, size_class_of_entry
 from engine.size_classes import class_state_key, size_class_for
 from engine.training import ModelGroup, RayDraw, sync
-from kernels.taichi.resample import resample_grids, transfer_objects
 from kernels.host.pointcloud import label_consistent
+from kernels.taichi.resample import resample_grids, transfer_objects
 from kernels.warp.pointcloud import ObjectClouds
 
 BACKGROUND_ID = 0

@@ -52,10 +52,11 @@ class ObjectCloudConfig:
     """...or at least this much surface, m^2 (its voxels times the voxel's face area; 0 = the
     fraction alone): a large part seen apart from the rest (a chair's seat) is no stray."""
     max_foreign_ratio: float = 2.0
-    """A voxel reaches the box only if the frames in which a pixel of another label (another
-    object, the background) fell into it are at most this multiple of the frames that saw it under
-    the object's own id (0 = off): a mask that spills onto a neighbour in a few frames is outvoted
-    by the frames that label the same place correctly."""
+    """A voxel is disputed when the frames in which a pixel of another label (another object, the
+    background) fell into it exceed this multiple of the frames that saw it under the object's own
+    id (0 = off); disputed voxels shape the box only within one voxel of the others' bounds (rule
+    (d)): a mask that spills onto a neighbour in a few frames is outvoted by the frames that label
+    the same place correctly."""
     max_coarsenings: int = 16
     """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
 

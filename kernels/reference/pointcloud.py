@@ -47,12 +47,11 @@ Per frame (`integrate`):
    the neighbour outvote them, so a spill reaches at most one voxel past the object, while the
    object's own surface where it touches another (a toy's low end on the table, in voxels that
    hold the table's surface too, outvoted 60 frames to 8, below a side no frame shows) keeps its
-   layer of voxels. The history before a
-   voxel existed counts too: a voxel created in this frame starts with the largest frame count of
-   the other objects' voxels that hold its point (each at its own voxel size, read after this
-   frame's points are added), so a spill onto a neighbour seen many times before is outvoted at
-   once, before it can grow a box (boxes never shrink). Coarsening keeps the maximum of the
-   merged voxels' foreign frames.
+   layer of voxels. The history before a voxel existed counts too: a voxel created in this frame
+   starts with the largest frame count of the other objects' voxels that hold its point (each at
+   its own voxel size, read after this frame's points are added), so a spill onto a neighbour seen
+   many times before is outvoted at once, before it can grow a box (boxes never shrink).
+   Coarsening keeps the maximum of the merged voxels' foreign frames.
 6. Boxes: the accepted voxel points, mapped to the object frame (x_obj = R x_world + t, identity
    unless set with `set_object_frame`), drive `kernels.host.boxes.grow_boxes`.
 """

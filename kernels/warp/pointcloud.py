@@ -594,12 +594,12 @@ DENSE_LOOKUP_CELLS = 1 << 23
 def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray]:
     """`kernels.host.pointcloud.accepted_voxels` of several clouds at once.
 
-    parts: [(keys [N, 3] int64, frames [N], foreign frames [N], neighbours [N], voxel size m), ...]. The candidates of every cloud
-    are shifted apart (relative keys, then consecutive x ranges with a gap of 2 voxels) so no
+    parts: [(keys [N, 3] int64, frames [N], foreign frames [N], neighbours [N], voxel size m), ...].
+    The undisputed candidates of every cloud are shifted apart (relative keys, then consecutive x ranges with a gap of 2 voxels) so no
     26-neighbourhood joins two clouds, labelled in one union-find, and compared with the largest
     component of their own cloud: the same flags as one reference call per cloud, with the numpy
-    overhead paid once. Falls back to per-cloud calls if the shifted keys would not fit the key
-    range.
+    overhead paid once; then each cloud's disputed candidates join by rule (d). Falls back to
+    per-cloud calls if the shifted keys would not fit the key range.
     """
     candidates = [candidate_voxels(frames, neighbours, config) & label_consistent(frames, foreign, config)
                   for _, frames, foreign, neighbours, _ in parts]
@@ -631,8 +631,8 @@ def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray
     flags = (sizes >= config.min_component_fraction * largest[owner]) | (sizes >= min_voxels[owner])
     for index, candidate in enumerate(candidates):
         results[index][candidate] = flags[owner == index]
-    return [admit_disputed(keys, candidate_voxels(frames, neighbours, config), label_consistent(frames, foreign, config),
-                           accepted)
+    return [admit_disputed(keys, candidate_voxels(frames, neighbours, config),
+                           label_consistent(frames, foreign, config), accepted)
             for (keys, frames, foreign, neighbours, _), accepted in zip(parts, results)]
 
 
@@ -876,8 +876,8 @@ class ObjectClouds:
         dim = len(slots) * self.table_size
         wp.launch(clear_slots, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self.keys, self.observations, self.frames, self.foreign,
-                          self.foreign_pending, self.sums, self.pending, self.pending_sums, self.neighbours, self.created, self.occupied,
-                          self.overflow, self.voxel_size, 2.0 if halve else 1.0])
+                          self.foreign_pending, self.sums, self.pending, self.pending_sums, self.neighbours,
+                          self.created, self.occupied, self.overflow, self.voxel_size, 2.0 if halve else 1.0])
         self._epoch += 1
         wp.launch(reinsert_coarser, dim=dim, device=self.device,
                   inputs=[slot_list, self.table_size, self.config.max_voxels, self._epoch, int(halve),
