@@ -117,7 +117,6 @@ class _Object:
     sums: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
     frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     foreign: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    created: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # voxels new in the last _add_points
     neighbours: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -193,14 +192,15 @@ class ReferenceObjectClouds:
             object_points = points[ids_of_points == instance_id]
             if len(object_points) == 0:
                 continue
-            added.append(obj)
-            if self._add_points(obj, object_points):
+            grew_coarser, created = self._add_points(obj, object_points)
+            added.append((obj, created))
+            if grew_coarser:
                 coarsened.append(int(instance_id))
         if self.config.max_foreign_ratio > 0:
-            for obj in added:
-                self._seed_foreign(obj)
+            for obj, created in added:
+                self._seed_foreign(obj, created)
         self._count_foreign(depth, instance, camera, pose)
-        for obj in added:
+        for obj, _ in added:
             instance_id = obj.instance_id
             had_box = obj.has_box
             if self._update_box(obj):
@@ -215,15 +215,17 @@ class ReferenceObjectClouds:
         self._frame += 1
         return report
 
-    def _seed_foreign(self, obj: _Object) -> None:
-        """Rule (d): the voxels created in this frame start with the other clouds' frames at their point."""
-        new = np.flatnonzero(obj.created)
+    def _seed_foreign(self, obj: _Object, created: np.ndarray) -> None:
+        """Rule (d): the voxels created in this frame (`created` [N] bool) start with the other clouds'
+        frames at their point."""
+        new = np.flatnonzero(created)
         points = obj.sums[new] / obj.observations[new, None]
         for other in self._objects:
             if other is obj or len(other.keys) == 0:
                 continue
-            order = np.argsort(pack_keys(other.keys))
-            packed = pack_keys(other.keys)[order]
+            packed = pack_keys(other.keys)
+            order = np.argsort(packed)
+            packed = packed[order]
             target = pack_keys(np.floor(points / other.voxel_size).astype(np.int64))
             position = np.minimum(np.searchsorted(packed, target), len(packed) - 1)
             found = packed[position] == target
@@ -241,7 +243,8 @@ class ReferenceObjectClouds:
             others = np.floor(points[labels != obj.instance_id] / obj.voxel_size).astype(np.int64)
             obj.foreign += np.isin(pack_keys(obj.keys), pack_keys(others))
 
-    def _add_points(self, obj: _Object, points: np.ndarray) -> bool:
+    def _add_points(self, obj: _Object, points: np.ndarray) -> tuple[bool, np.ndarray]:
+        """Adds one frame's points; (whether the cloud coarsened, [N] bool: the voxels this frame created)."""
         coarsened = pruned = False
         for _ in range(self.config.max_coarsenings + 2):
             frame_keys = np.floor(points / obj.voxel_size).astype(np.int64)
@@ -272,9 +275,8 @@ class ReferenceObjectClouds:
             np.concatenate([obj.foreign, np.zeros(len(unique), np.int64)]),
         )
         obj.keys, obj.observations, obj.sums, obj.frames, obj.foreign = merged, observations, total, frames, foreign
-        obj.created = ~np.isin(pack_keys(merged), pack_keys(old_keys))
         obj.neighbours = _count_neighbours(merged)
-        return coarsened
+        return coarsened, ~np.isin(pack_keys(merged), pack_keys(old_keys))
 
     @staticmethod
     def _coarsen(obj: _Object) -> None:

@@ -601,8 +601,9 @@ def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray
     overhead paid once; then each cloud's disputed candidates join by rule (d). Falls back to
     per-cloud calls if the shifted keys would not fit the key range.
     """
-    candidates = [candidate_voxels(frames, neighbours, config) & label_consistent(frames, foreign, config)
-                  for _, frames, foreign, neighbours, _ in parts]
+    per_voxel = [candidate_voxels(frames, neighbours, config) for _, frames, _, neighbours, _ in parts]
+    consistent = [label_consistent(frames, foreign, config) for _, frames, foreign, _, _ in parts]
+    candidates = [base & agreed for base, agreed in zip(per_voxel, consistent)]
     shifted, owner, start = [], [], 0
     for index, ((keys, _, _, _, _), candidate) in enumerate(zip(parts, candidates)):
         keys = keys[candidate]
@@ -631,9 +632,8 @@ def accepted_voxels_batched(parts, config: ObjectCloudConfig) -> list[np.ndarray
     flags = (sizes >= config.min_component_fraction * largest[owner]) | (sizes >= min_voxels[owner])
     for index, candidate in enumerate(candidates):
         results[index][candidate] = flags[owner == index]
-    return [admit_disputed(keys, candidate_voxels(frames, neighbours, config),
-                           label_consistent(frames, foreign, config), accepted)
-            for (keys, frames, foreign, neighbours, _), accepted in zip(parts, results)]
+    return [admit_disputed(keys, base, agreed, accepted)
+            for (keys, _, _, _, _), base, agreed, accepted in zip(parts, per_voxel, consistent, results)]
 
 
 def component_roots(keys: np.ndarray) -> np.ndarray:
