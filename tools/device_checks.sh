@@ -146,8 +146,9 @@ for spec in (ModelSpec(), BackgroundConfig().spec(ModelSpec())):
     tests/kernels/test_warp_reprojection.py -k "matches_reference or sphere" >"$logs/tests_warp.txt" 2>&1 &
 }
 decide_pass() {  # the training pass the rest of this machine's visit uses (kept in /tmp for later calls)
-  # The fused pass passed none of the end-to-end runs on CUDA (FUSED_CUDA_FAULT in
-  # kernels/taichi/field/build.py): only TRY_FUSED=1 lets its passing unit tests select it.
+  # The object model's fused plan (87 KB) exceeds the 48 KB of shared memory Taichi 1.7.4 can give
+  # a kernel (fused.TAICHI_SHARED_LIMIT_BYTES), so build_kernels trains it staged on CUDA whatever
+  # this says; TRY_FUSED=1 with passing fused CUDA tests asks for the fused pass where a plan fits.
   if [ "${TRY_FUSED:-0}" = 1 ] && grep -q "ERROR SUMMARY: 0 errors" "$logs/memcheck_fused.txt" \
      && grep -q " passed" "$logs/memcheck_fused.txt" \
      && ! grep -q "failed" "$logs/memcheck_fused.txt" && grep -q " passed" "$logs/tests_fused_cuda_f64.txt" \

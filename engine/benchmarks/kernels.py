@@ -63,9 +63,12 @@ def main(argv) -> int:
         spec = BackgroundConfig().spec(spec)
     rng = np.random.default_rng(args.seed)
     fused = {"default": None, "fused": True, "staged": False}[args.training]
-    group = ModelGroup(spec, args.dtype, args.rays, capacity=args.objects,
-                       kernel_options={"mlp_block": args.mlp_block, "fused_training": fused,
-                                       "block_threads": args.block_threads, "block_rays": args.block_rays})
+    try:
+        group = ModelGroup(spec, args.dtype, args.rays, capacity=args.objects,
+                           kernel_options={"mlp_block": args.mlp_block, "fused_training": fused,
+                                           "block_threads": args.block_threads, "block_rays": args.block_rays})
+    except ValueError as error:  # e.g. --training fused where its block plan does not fit
+        raise SystemExit(f"tools/benchmark.py kernels: {error}") from None
     models, kernels = group.models, group.kernels
     slots = np.arange(args.objects)
     models.initialise(slots, seed=args.seed)

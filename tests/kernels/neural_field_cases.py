@@ -63,14 +63,14 @@ def add_face_rays(rays: dict, batch_index: int) -> None:
         rays["target_depth"][batch_index, ray] = 2.0
 
 
-def make_case(seed: int, capacity: int, slots, rays: int, faces: bool = True):
+def make_case(seed: int, capacity: int, slots, rays: int, faces: bool = True, spec=SPEC):
     """(params, slots, rays) float64 numpy; with faces, slot slots[0] gets the exact box and face rays."""
     rng = np.random.default_rng(seed)
-    params = synthetic_batch.random_params(SPEC, capacity, rng)
+    params = synthetic_batch.random_params(spec, capacity, rng)
     slots = np.asarray(slots, dtype=np.int32)
     if faces:
         exact_face_object(params, int(slots[0]))
-    batch = synthetic_batch.random_rays(SPEC, params, slots, rays, rng)
+    batch = synthetic_batch.random_rays(spec, params, slots, rays, rng)
     if faces:
         add_face_rays(batch, 0)
     return params, slots, batch

@@ -1,6 +1,8 @@
 """The kernel-set cache of build_kernels: each kernel is built (and so compiled) once per what it
 depends on; a render option never rebuilds a training pass. Uses the kernel sets other tests
 compile anyway, so it adds no compile of its own."""
+import dataclasses
+
 import numpy as np
 import taichi as ti
 
@@ -45,21 +47,32 @@ def test_every_encoding_of_the_spec_has_kernels():
     assert sorted(ENCODINGS) == sorted(spec_module.ENCODINGS)
 
 
-def test_fused_plan_is_checked_against_the_card():
-    from kernels.taichi.field.fused import FusedOptions, block_plan, shared_memory_verdict
+H100_LIKE = dict(name="H100-like", multiprocessors=132, shared_per_block_optin=227 * 1024,
+                 shared_per_multiprocessor=228 * 1024, reserved_shared_per_block=1024,
+                 threads_per_multiprocessor=2048, blocks_per_multiprocessor=32)
+NARROW_SPEC = dataclasses.replace(SPEC, geometry_hidden=(16,), color_hidden=(16, 16))
+"""16-wide MLPs: a fused block plan of 20 KB (f32), within Taichi's 48 KB."""
+
+
+def test_fused_plan_is_checked_against_the_card_and_taichi():
+    from kernels.taichi.field.fused import (TAICHI_SHARED_LIMIT_BYTES, FusedOptions, block_plan,
+                                            shared_memory_verdict)
     from kernels.taichi.runtime import CudaLimits
 
-    h100 = CudaLimits("H100-like", multiprocessors=132, shared_per_block_optin=227 * 1024,
-                      shared_per_multiprocessor=228 * 1024, reserved_shared_per_block=1024,
-                      threads_per_multiprocessor=2048, blocks_per_multiprocessor=32)
+    h100 = CudaLimits(**H100_LIKE)
     plan_bytes = block_plan(SPEC, ti.f32, 64, 4).size * 4
-    assert 48 * 1024 < plan_bytes < 114 * 1024  # dynamic shared memory, two blocks per multiprocessor
-    assert shared_memory_verdict(SPEC, ti.f32, FusedOptions(64, 4), h100) == (2, None)
+    assert TAICHI_SHARED_LIMIT_BYTES < plan_bytes < h100.shared_per_block_optin  # the card could, Taichi cannot
+    resident, reason = shared_memory_verdict(SPEC, ti.f32, FusedOptions(64, 4), h100)
+    assert resident == 0 and f"{plan_bytes} B" in reason and f"at most {TAICHI_SHARED_LIMIT_BYTES} B" in reason
+    narrow_bytes = block_plan(NARROW_SPEC, ti.f32, 64, 4).size * 4
+    assert narrow_bytes <= TAICHI_SHARED_LIMIT_BYTES
+    expected = h100.shared_per_multiprocessor // (narrow_bytes + h100.reserved_shared_per_block)
+    assert shared_memory_verdict(NARROW_SPEC, ti.f32, FusedOptions(64, 4), h100) == (expected, None)
     assert h100.resident_blocks(1024, 1024) == 2  # the thread count decides
-    small = h100._replace(name="48 KB card", shared_per_block_optin=48 * 1024)
-    resident, reason = shared_memory_verdict(SPEC, ti.f32, FusedOptions(64, 4), small)
-    assert resident == 0 and f"{plan_bytes} B" in reason and "48 KB card" in reason
-    assert shared_memory_verdict(SPEC, ti.f32, FusedOptions(64, 4), None)[0] == 0  # no driver, no fused pass
+    small = h100._replace(name="16 KB card", shared_per_block_optin=16 * 1024)
+    resident, reason = shared_memory_verdict(NARROW_SPEC, ti.f32, FusedOptions(64, 4), small)
+    assert resident == 0 and f"{narrow_bytes} B" in reason and "16 KB card" in reason
+    assert shared_memory_verdict(NARROW_SPEC, ti.f32, FusedOptions(64, 4), None)[0] == 0  # no driver, no fused pass
 
 
 def test_vmap_size_mlp_defaults_to_the_staged_pass():
@@ -72,20 +85,19 @@ def test_vmap_size_mlp_defaults_to_the_staged_pass():
     assert _default_pass(SPEC, ti.f32, "cpu", FusedOptions(64, 4)) == (True, None)
 
 
-def test_cuda_trains_with_the_staged_pass_unless_the_fused_one_is_asked_for(monkeypatch):
-    """The fused pass faulted on CUDA end to end (FUSED_CUDA_FAULT): CUDA's default is the staged
-    pass, with the reason; $PRIORMAP_TRAINING_PASS=fused still selects it where it fits."""
+def test_cuda_takes_the_fused_pass_only_where_its_plan_fits(monkeypatch):
+    """On CUDA the object model's plan exceeds Taichi's 48 KB: staged, with the reason, by default
+    and when $PRIORMAP_TRAINING_PASS=fused asks; a plan that fits takes the fused pass."""
     from kernels.taichi import runtime
-    from kernels.taichi.field.build import FUSED_CUDA_FAULT, TRAINING_PASS_VARIABLE, _default_pass
+    from kernels.taichi.field.build import TRAINING_PASS_VARIABLE, _default_pass
     from kernels.taichi.field.fused import FusedOptions
 
+    monkeypatch.setattr(runtime, "cuda_limits", lambda: runtime.CudaLimits(**H100_LIKE))
     monkeypatch.delenv(TRAINING_PASS_VARIABLE, raising=False)
-    assert _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (False, FUSED_CUDA_FAULT)
-    h100 = runtime.CudaLimits("H100-like", multiprocessors=132, shared_per_block_optin=227 * 1024,
-                              shared_per_multiprocessor=228 * 1024, reserved_shared_per_block=1024,
-                              threads_per_multiprocessor=2048, blocks_per_multiprocessor=32)
-    monkeypatch.setattr(runtime, "cuda_limits", lambda: h100)
+    fused, reason = _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4))
+    assert not fused and reason.startswith("the fused pass does not fit") and "Taichi" in reason
+    assert _default_pass(NARROW_SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (True, None)
     monkeypatch.setenv(TRAINING_PASS_VARIABLE, "fused")
-    assert _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (True, None)
+    assert _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4))[0] is False
     monkeypatch.setenv(TRAINING_PASS_VARIABLE, "staged")
-    assert _default_pass(SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (False, None)
+    assert _default_pass(NARROW_SPEC, ti.f32, "gpu", FusedOptions(64, 4)) == (False, None)

@@ -20,11 +20,6 @@ TRAINING_PASS_VARIABLE = "PRIORMAP_TRAINING_PASS"
 """Environment variable ('fused' or 'staged') overriding the default training pass (benchmarks
 and device checks compare the two without editing configs); an explicit fused_training wins."""
 
-FUSED_CUDA_FAULT = ("the fused pass is opt-in on CUDA ($PRIORMAP_TRAINING_PASS=fused): in end-to-end runs at the "
-                    "paper's settings it writes shared memory out of bounds (compute-sanitizer memcheck on an H200, "
-                    "docs/benchmarks.md, GPU path)")
-"""Why CUDA trains with the staged pass by default; the staged pass ran the same runs to the end."""
-
 _KERNEL_SETS: dict = {}
 
 
@@ -55,11 +50,12 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
         up to 64 wide and 3 hidden layers in all (the object model: 1.2-1.6x faster on the CPU),
         staged otherwise (a vMAP-size background, 4 x 128 + 2 x 128 hidden, 1024 rays: 0.45 s per
         step fused vs 0.34-0.44 s staged on the CPU, and a 424 s cold compile); on CUDA fused only
-        where its block plan fits the card's shared memory, else staged with the reason in
-        `fallback_reason` (and a warning); for now CUDA takes the fused pass only when
-        $PRIORMAP_TRAINING_PASS = fused asks for it (`FUSED_CUDA_FAULT`). $PRIORMAP_TRAINING_PASS =
-        fused | staged overrides the default. Explicit fused_training=True on a card it does not fit
-        is an error.
+        where its block plan fits the card's and Taichi's shared memory (48 KB,
+        `fused.TAICHI_SHARED_LIMIT_BYTES`: the object model's 87 KB plan does not), else staged with
+        the reason in `fallback_reason` (and a warning when $PRIORMAP_TRAINING_PASS = fused asked
+        for the fused pass). $PRIORMAP_TRAINING_PASS = fused | staged overrides the default (fused
+        still only where it fits). Explicit fused_training=True where
+        it does not fit is an error.
     feature_major: per-sample scratch layout of the staged pass, render and query, default
         feature-major (consecutive samples of one feature contiguous: coalesced on CUDA).
         Sample-major (False) is kept and tested.
@@ -101,7 +97,7 @@ def build_kernels(spec: ModelSpec, dtype=ti.f32, render_samples: int = 24,
     if key not in _KERNEL_SETS:
         kernels = NeuralFieldKernels(spec, dtype, options, shared_memory=backend == "gpu")
         kernels.fallback_reason = fallback_reason
-        if fallback_reason:
+        if fallback_reason and os.environ.get(TRAINING_PASS_VARIABLE) == "fused":  # asked for, not given
             warnings.warn(f"training with the staged pass: {fallback_reason}", stacklevel=2)
         _KERNEL_SETS[key] = kernels
     return _KERNEL_SETS[key]
@@ -117,8 +113,6 @@ def _default_pass(spec: ModelSpec, dtype, backend: str, fused_options: FusedOpti
     if choice == "staged" or (not choice and not _fused_pays(spec)):
         return False, None
     if backend == "gpu":
-        if not choice:
-            return False, FUSED_CUDA_FAULT
         _, reason = shared_memory_verdict(spec, dtype, fused_options, runtime.cuda_limits())
         if reason is not None:
             return False, f"the fused pass does not fit: {reason}"

@@ -1,6 +1,6 @@
-"""The fused training pass (the default for object-size MLPs on the CPU; on CUDA only on request,
-`$PRIORMAP_TRAINING_PASS=fused`, where its block plan fits: end to end it writes shared memory out
-of bounds there, `kernels.taichi.field.build.FUSED_CUDA_FAULT`).
+"""The fused training pass (the default for object-size MLPs on the CPU; on CUDA wherever its block
+plan fits the 48 KB of shared memory that Taichi can give a kernel, `TAICHI_SHARED_LIMIT_BYTES`:
+not the object model's 87 KB plan, which trains with the staged pass there).
 
 A launch has `blocks` blocks of `threads` threads; the batch's work items (chunks of `rays` rays
 of one object, 56 samples by default) are cut into `blocks` contiguous ranges of equal length, so
@@ -16,10 +16,9 @@ Activations never leave block memory (`block`): CUDA shared memory, or on the CP
 per block with the block's threads run one after another between barriers (the same code, so the
 CPU tests check the CUDA algorithm, object changes inside a block included).
 
-On CUDA the plan is checked against the card (`shared_memory_verdict`, limits read from the
-driver: `runtime.cuda_limits`): a plan larger than a block may opt in to (227 KB on an H100)
-falls back to the staged pass with the reason (build_kernels). The default plan takes 87 KB
-(f32): Taichi places a shared array over 48 KB in dynamic shared memory and opts the kernel in.
+On CUDA the plan is checked against the card and against Taichi (`shared_memory_verdict`, limits
+read from the driver: `runtime.cuda_limits`): a plan over 48 KB falls back to the staged pass with
+the reason (build_kernels). The default plan takes 87 KB (f32).
 
 Measured on the 2-core CPU (`python tools/benchmark.py kernels --backend cpu --objects 4 --rays
 1024 --repeats 15 [--training staged]`, f32, load ~4 from other jobs, three interleaved pairs):
@@ -101,15 +100,29 @@ def block_plan(spec: ModelSpec, dt, threads: int, rays: int) -> BlockPlan:
     return BlockPlan.of(spec, threads, rays, build_encoding(spec, dt).block_scalars(threads))
 
 
+TAICHI_SHARED_LIMIT_BYTES = 48 * 1024
+"""The most shared memory a Taichi 1.7.4 CUDA kernel can use. Its code generator moves a
+`SharedArray` over 48 KB into dynamic shared memory and records the size, but its kernel launcher
+(taichi/runtime/cuda/kernel_launcher.cpp) launches every task with 0 bytes of dynamic shared memory,
+so every access to such an array is out of bounds (measured on an H200: a one-kernel probe with an
+88 640 B array raises CUDA_ERROR_ILLEGAL_ADDRESS and compute-sanitizer reports invalid __shared__
+writes; the same probe at 48 000 B is exact). Cards allow more (227 KB per block on an H100)."""
+
+
 def shared_memory_verdict(spec: ModelSpec, dt, options: FusedOptions, limits) -> tuple[int, str | None]:
     """(resident blocks per multiprocessor, None) if the fused pass's block plan for `spec` fits
-    the CUDA device described by `limits` (`runtime.CudaLimits`), else (0, why not)."""
+    the CUDA device described by `limits` (`runtime.CudaLimits`) and Taichi's static shared
+    memory (`TAICHI_SHARED_LIMIT_BYTES`), else (0, why not)."""
     plan = block_plan(spec, dt, options.block_threads, options.block_rays)
     block_bytes = plan.size * (4 if dt == ti.f32 else 8)
     if limits is None:
         return 0, "no CUDA driver answered the device-limit query"
     if options.block_threads > 1024:
         return 0, f"{options.block_threads} threads per block exceed CUDA's 1024"
+    if block_bytes > TAICHI_SHARED_LIMIT_BYTES:
+        return 0, (f"its block plan needs {block_bytes} B of shared memory per block ({options.block_threads} "
+                   f"threads x {options.block_rays} rays); Taichi {'.'.join(map(str, ti.__version__))} gives a kernel "
+                   f"at most {TAICHI_SHARED_LIMIT_BYTES} B (it launches larger arrays with none)")
     resident = limits.resident_blocks(block_bytes, options.block_threads)
     if resident < 1:
         return 0, (f"its block plan needs {block_bytes} B of shared memory per block ({options.block_threads} "
