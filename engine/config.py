@@ -347,6 +347,16 @@ class MeshingConfig:
     demo: seen accuracy 0.24 cm but seen completion 0.26 -> 0.28 cm: real surface cut at edges)."""
     free_space_min_views: int = 1
     """Keyframes that must have seen through a node before it is emptied."""
+    refine_to_depth: bool = True
+    """After marching cubes, move every vertex that the object's keyframes show (facing the
+    camera, on the object's own mask, within `refine_max_shift_m` of the measured surface) along
+    its normal onto the measured depth, by the mean point-to-plane residual over those keyframes
+    (beyond the paper; engine/depth_refinement.py, docs/quality.md)."""
+    refine_max_shift_m: float = 0.01
+    """Largest residual a keyframe may contribute to a vertex's shift, metres."""
+    refine_min_cos: float = 0.2
+    """Smallest cosine between a vertex's normal and its direction to the camera for a keyframe to
+    count (grazing views measure depth poorly)."""
     report_min_training_steps: int = 40
     """An object that ends without a mesh after fewer optimisation steps than this is reported as
     created too late (objects.json, the run summary) rather than as a model with no surface; it
@@ -572,19 +582,19 @@ class MapperConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # Reduced settings for the 2-core CPU demo. Fewer rays and steps per frame, so the learning
     # rates are raised (x4 grids, x6 MLPs) to converge in the frames a short demo has; every other
-    # value stays the paper's.
+    # value stays the paper's (meshes too: the 5 mm lattice, which a 1 cm one undercut by 0.3-1.0
+    # points of CR@1cm and, with sensor noise, 0.1 cm of seen completion; docs/quality.md).
     "fast": {
         "sampling": {"rays_per_object": 1024, "keyframes_per_step": 4},
         "keyframes": {"object_interval": 10, "background_interval": 20},
         "optim": {"steps_per_frame": 2, "grid_lr": 0.02, "mlp_lr": 0.002},
         "background": {"rays": 1024, "grid_base_resolution": 16, "grid_levels": 3},
-        "meshing": {"voxel_size_m": 0.01},
     },
     "paper": {},
     # The paper's behaviour wherever this project goes beyond it (issue 13), so its numbers can be
     # reproduced: one entry per extension. Combine with another preset: "fast+paper-faithful".
     "paper-faithful": {
-        "meshing": {"clip_region": "cube", "carve_free_space": False},
+        "meshing": {"clip_region": "cube", "carve_free_space": False, "refine_to_depth": False},
         "model": {"larger_base_resolutions": []},
         "optim": {"finish_min_steps": 0},
     },
@@ -741,6 +751,10 @@ def validate(config: MapperConfig) -> None:
                           f"{config.meshing.free_space_tolerance_m}")
     if config.meshing.free_space_window_px < 0:
         raise ConfigError(f"meshing.free_space_window_px: must be at least 0, got {config.meshing.free_space_window_px}")
+    if not config.meshing.refine_max_shift_m >= 0:
+        raise ConfigError(f"meshing.refine_max_shift_m: must be at least 0, got {config.meshing.refine_max_shift_m}")
+    if not -1.0 <= config.meshing.refine_min_cos <= 1.0:
+        raise ConfigError(f"meshing.refine_min_cos: must lie in [-1, 1], got {config.meshing.refine_min_cos}")
     if config.meshing.free_space_min_views < 1:
         raise ConfigError(f"meshing.free_space_min_views: must be at least 1, got {config.meshing.free_space_min_views}")
     if config.meshing.report_min_training_steps < 0:

@@ -23,6 +23,7 @@ from engine.config import MapperConfig
 from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
 from engine.library.store import LibraryError
 from engine.budget import step_plan
+from engine.depth_refinement import DepthEvidence
 from engine.meshing import FreeSpaceEvidence, extract, extract_mesh
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.object_report import OBJECTS_REPORT, Sighting, object_status, record_sightings
@@ -31,6 +32,7 @@ from engine.preprocess import background_by_class, clean_frame
 from engine.priors import ObjectPriors, load_entries, size_class_of_entry
 from engine.size_classes import class_state_key, size_class_for
 from engine.training import ModelGroup, RayDraw, sync
+from kernels.common.camera import nearest_rigid
 from kernels.host.pointcloud import label_consistent
 from kernels.taichi.resample import resample_grids, transfer_objects
 from kernels.warp.pointcloud import ObjectClouds
@@ -476,28 +478,40 @@ class Mapper:
         the region meshing.clip_region names."""
         meshing = self.config.meshing
         self._extractions = {}
-        frames = self._stored_depth_and_poses() if meshing.carve_free_space else None
+        frames = self._stored_frames() if meshing.carve_free_space or meshing.refine_to_depth else None
         for instance_id, record in sorted(self.records.items()):
             region = None if meshing.clip_region == "cube" else self._mesh_region(record)
-            free_space = None if frames is None else self._free_space_evidence(instance_id, *frames)
+            slots = [slot for slot, _ in self.keyframes.candidates(instance_id)]
+            free_space = self._free_space_evidence(slots, *frames) if meshing.carve_free_space else None
+            depth = self._depth_evidence(instance_id, slots, *frames) if meshing.refine_to_depth else None
             self._extractions[instance_id] = extract(self.group_of(record), record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
                                                      min_component_area_frac=meshing.min_component_area_frac,
-                                                     close_cuts=meshing.close_cuts, free_space=free_space)
+                                                     close_cuts=meshing.close_cuts, free_space=free_space,
+                                                     depth=depth)
         return {instance_id: extraction.mesh for instance_id, extraction in self._extractions.items()}
 
-    def _stored_depth_and_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """Depth [slots, H, W] and T_wc [slots, 4, 4] of every frame slot, read from the device once."""
-        _, depth, _, pose = self.store.arrays()
-        return depth.to_numpy(), pose.to_numpy().astype(np.float64)
+    def _stored_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Depth [slots, H, W], instance ids [slots, H, W] and T_wc [slots, 4, 4] of every frame
+        slot, read from the device once."""
+        _, depth, instance, pose = self.store.arrays()
+        return depth.to_numpy(), instance.to_numpy(), pose.to_numpy().astype(np.float64)
 
-    def _free_space_evidence(self, instance_id: int, depth: np.ndarray, pose: np.ndarray) -> FreeSpaceEvidence:
-        """The object's real keyframes (its buffer and the recent frames that show it; never views
-        synthesised from a library prior) as free-space evidence for its mesh."""
+    # The evidence below comes from the frame slots of an object's real keyframes (its buffer and
+    # the recent frames that show it; never views synthesised from a library prior).
+    def _free_space_evidence(self, slots: list, depth: np.ndarray, instance: np.ndarray,
+                             pose: np.ndarray) -> FreeSpaceEvidence:
         meshing = self.config.meshing
-        views = [(depth[slot], pose[slot]) for slot, _ in self.keyframes.candidates(instance_id)]
-        return FreeSpaceEvidence(views, self.intrinsics, meshing.free_space_tolerance_m,
-                                 meshing.free_space_window_px, meshing.free_space_min_views)
+        return FreeSpaceEvidence([(depth[slot], pose[slot]) for slot in slots], self.intrinsics,
+                                 meshing.free_space_tolerance_m, meshing.free_space_window_px,
+                                 meshing.free_space_min_views)
+
+    def _depth_evidence(self, instance_id: int, slots: list, depth: np.ndarray, instance: np.ndarray,
+                        pose: np.ndarray) -> DepthEvidence:
+        meshing = self.config.meshing
+        # the store keeps poses in float32: nearest_rigid restores what check_rigid accepts
+        return DepthEvidence([(depth[slot], instance[slot], nearest_rigid(pose[slot])) for slot in slots],
+                             self.intrinsics, instance_id, meshing.refine_max_shift_m, meshing.refine_min_cos)
 
     def _mesh_region(self, record: ObjectRecord) -> np.ndarray:
         """The part of `record`'s unit cube its mesh may occupy (meshing.clip_region 'box' or
@@ -543,6 +557,8 @@ class Mapper:
                 row["components_dropped"] = extraction.components_dropped
                 row["area_dropped_m2"] = extraction.area_dropped_m2
                 row["nodes_carved"] = extraction.nodes_carved
+                row["vertices_refined"] = extraction.vertices_refined
+                row["mean_refinement_mm"] = round(1000.0 * extraction.mean_refinement_m, 3)
             rows.append({"instance_id": instance_id, "name": self.object_names.get(instance_id), **row})
         return {"frames": self.frames_seen, "objects": rows,
                 "without_mesh": [row["instance_id"] for row in rows if row["status"] != "mesh"]}

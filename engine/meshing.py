@@ -8,13 +8,16 @@ Small disconnected pieces are then dropped by `drop_small_components`' rule.
 
 With free-space evidence (`FreeSpaceEvidence`: the object's keyframes), lattice nodes that keyframe
 depth saw through are emptied before marching cubes: a surface cannot stand where a camera saw
-past it to something farther away (floaters, surfaces that bulge towards the camera).
+past it to something farther away (floaters, surfaces that bulge towards the camera). With depth
+evidence (`engine.depth_refinement`), the vertices that keyframes show are then moved onto the
+measured depth.
 """
 import dataclasses
 
 import numpy as np
 import trimesh
 
+from engine.depth_refinement import DepthEvidence, refine_to_depth
 from engine.objects import cube_to_world
 from kernels.host.marching_cubes import OCCUPANCY_LEVEL
 from kernels.warp.marching_cubes import marching_cubes
@@ -40,6 +43,10 @@ class Extraction:
     """Their total area, m^2."""
     nodes_carved: int = 0
     """Lattice nodes emptied because keyframe depth saw through them (free-space evidence)."""
+    vertices_refined: int = 0
+    """Mesh vertices moved onto the measured depth (depth evidence)."""
+    mean_refinement_m: float = 0.0
+    """Their mean absolute shift, metres."""
 
     def why_empty(self) -> str:
         """Why `mesh` is None, in words (empty string when there is a mesh)."""
@@ -111,7 +118,8 @@ def drop_small_components(mesh: trimesh.Trimesh, min_area_frac: float) -> tuple[
 
 def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_device: str = "cpu",
             region: np.ndarray | None = None, min_component_area_frac: float = 0.0,
-            close_cuts: bool = False, free_space: FreeSpaceEvidence | None = None) -> Extraction:
+            close_cuts: bool = False, free_space: FreeSpaceEvidence | None = None,
+            depth: DepthEvidence | None = None) -> Extraction:
     """The 0.5-level set of one model's occupancy, in world coordinates, vertex-coloured.
 
     region: the part of the model's unit cube to mesh (lower xyz, upper xyz, cube coordinates;
@@ -121,6 +129,8 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     min_component_area_frac: see `drop_small_components`.
     close_cuts: close the surface at the region's faces too (caps where the model is occupied).
     free_space: empty the lattice nodes its views saw through (None: the model's occupancy as is).
+    depth: move the vertices its views show onto their depth (`engine.depth_refinement`; None: the
+    marching-cubes vertices as they are). Colours are read at the moved vertices.
     """
     world_to_cube = group.models.transforms([slot])[0]
     side = lattice_side(world_to_cube, voxel_size_m, max_side)
@@ -148,6 +158,9 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     mesh, result.components_dropped, result.area_dropped_m2 = drop_small_components(mesh, min_component_area_frac)
     if len(mesh.faces) == 0:
         return result
+    if depth is not None:
+        mesh, refinement = refine_to_depth(mesh, depth)
+        result.vertices_refined, result.mean_refinement_m = refinement.vertices_moved, refinement.mean_shift_m
     _, rgb = group.kernels.query_points(group.models, np.asarray(mesh.vertices), slot, points_are_world=True,
                                         with_color=True)
     colors = np.concatenate([np.clip(np.rint(rgb * 255), 0, 255), np.full((len(rgb), 1), 255)], axis=1)

@@ -74,6 +74,8 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"meshing": {"clip_region": "sphere"}}, r"meshing.clip_region: must be one of cube, box, observed"),
     ({"meshing": {"min_component_area_frac": -0.1}}, r"meshing.min_component_area_frac: must be in \[0, 1\]"),
     ({"meshing": {"clip_margin_m": -0.01}}, r"meshing.clip_margin_m: must be at least 0"),
+    ({"meshing": {"refine_max_shift_m": -0.01}}, r"meshing.refine_max_shift_m: must be at least 0"),
+    ({"meshing": {"refine_min_cos": 1.5}}, r"meshing.refine_min_cos: must lie in \[-1, 1\]"),
     ({"optim": {"finish_min_steps": -1}}, r"optim.finish_min_steps: must be at least 0"),
     ({"objects": {"cloud_min_component_area_m2": -1}}, r"objects.cloud_min_component_area_m2: must be at least 0"),
     ({"model": {"rendered_depth": "centre"}}, r"model.rendered_depth: must be one of midpoint, sample"),
@@ -88,6 +90,7 @@ def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
     assert (default.meshing.clip_region, default.meshing.min_component_area_frac) == ("box", 0.0)
     assert (faithful.meshing.clip_region, faithful.meshing.min_component_area_frac) == ("cube", 0.0)
     assert default.meshing.carve_free_space and not faithful.meshing.carve_free_space
+    assert default.meshing.refine_to_depth and not faithful.meshing.refine_to_depth
     assert (default.model.larger_base_resolutions, faithful.model.larger_base_resolutions) == ((32, 48), ())
     assert (default.optim.finish_min_steps, faithful.optim.finish_min_steps) == (100, 0)
     # Everything else is the fast preset's.

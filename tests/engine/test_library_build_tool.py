@@ -162,7 +162,7 @@ def test_run_tool_makes_one_entry_per_object(smoke_scene, tmp_path):
 
     tiny = {"sampling": {"rays_per_object": 256, "keyframes_per_step": 2}, "keyframes": {"object_interval": 3},
             "optim": {"steps_per_frame": 1, "finish_min_steps": 0}, "background": {"enabled": False},
-            "meshing": {"voxel_size_m": 0.01}}  # the fast preset's lattice: the run's meshes are not looked at
+            "meshing": {"voxel_size_m": 0.01}}  # a coarse lattice: the run's meshes are not looked at
     run_dir = tmp_path / "run_a"
     reconstruct(smoke_scene / "seq0", run_dir, config=load_config(tiny), frames=6, progress=False)
     library_dir = tmp_path / "library"
