@@ -353,7 +353,8 @@ class MeshingConfig:
     its normal onto the measured depth, by the mean point-to-plane residual over those keyframes
     (beyond the paper; engine/depth_refinement.py, docs/quality.md)."""
     refine_max_shift_m: float = 0.01
-    """Largest residual a keyframe may contribute to a vertex's shift, metres."""
+    """Largest residual a keyframe may contribute to a vertex's shift, metres (so also the most a
+    vertex moves, and how far a mesh cut at its clip region may come to lie outside it)."""
     refine_min_cos: float = 0.2
     """Smallest cosine between a vertex's normal and its direction to the camera for a keyframe to
     count (grazing views measure depth poorly)."""

@@ -108,7 +108,9 @@ def test_meshes_are_clipped_to_the_region_clip_region_names(full_run, smoke_scen
     mapper.load_state_dict(arrays, header["mapper"])
     meshes = {}
     for region in ("cube", "box", "observed"):
-        mapper.config = dataclasses.replace(config, meshing=dataclasses.replace(config.meshing, clip_region=region))
+        # the cut itself: vertices moved onto the depth afterwards may leave it by up to refine_max_shift_m
+        mapper.config = dataclasses.replace(config, meshing=dataclasses.replace(config.meshing, clip_region=region,
+                                                                                 refine_to_depth=False))
         meshes[region] = mapper.meshes()
     outside_box = 0
     for instance_id, record in mapper.records.items():
