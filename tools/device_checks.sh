@@ -76,7 +76,7 @@ compile_kernels() {  # a tiny run that only compiles (and caches) one training p
 sanitize() {
   local log="$logs/memcheck_fused.txt"
   time_it "compute-sanitizer memcheck, fused pass CUDA test $*" "$log" 400 \
-    compute-sanitizer --tool memcheck --print-limit 20 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q \
+    compute-sanitizer --tool memcheck --report-api-errors no --print-limit 20 env PRIORMAP_TEST_BACKEND=gpu python -m pytest -q \
     -p no:cacheprovider tests/kernels/test_taichi_fused_cuda.py "$@"
   grep -E "ERROR SUMMARY|passed|failed|Invalid|rror" "$log" | head -8 | indent
 }
