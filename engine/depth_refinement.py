@@ -22,7 +22,7 @@ import dataclasses
 import numpy as np
 import trimesh
 
-from kernels.common.camera import Intrinsics, camera_rays, project_to_pixels
+from kernels.common.camera import Intrinsics, pixel_rays, project_to_pixels
 
 
 @dataclasses.dataclass
@@ -60,9 +60,9 @@ def depth_residuals(vertices: np.ndarray, normals: np.ndarray, evidence: DepthEv
         _, u, v, inside = project_to_pixels(vertices, evidence.intrinsics, T_wc, depth.shape)
         measured = np.where(inside, depth[v, u], 0.0).astype(np.float64)
         own = inside & (measured > 0) & (instance[v, u] == evidence.instance_id)
-        camera = T_wc[:3, 3]
-        points = (camera_rays(evidence.intrinsics, u, v) * measured[:, None]) @ T_wc[:3, :3].T + camera
-        to_camera = camera - vertices
+        origins, directions = pixel_rays(evidence.intrinsics, T_wc, u, v)
+        points = origins + directions * measured[:, None]  # the measured surface point of each pixel
+        to_camera = origins - vertices
         facing = np.einsum("ij,ij->i", normals, to_camera) / np.maximum(np.linalg.norm(to_camera, axis=1), 1e-12)
         residual = np.einsum("ij,ij->i", normals, points - vertices)
         accepted = own & (facing >= evidence.min_cos) & (np.abs(residual) <= evidence.max_shift_m)
