@@ -478,12 +478,15 @@ class Mapper:
         the region meshing.clip_region names."""
         meshing = self.config.meshing
         self._extractions = {}
-        frames = self._stored_frames() if meshing.carve_free_space or meshing.refine_to_depth else None
+        depth_images = instances = poses = None
+        if meshing.carve_free_space or meshing.refine_to_depth:
+            depth_images, instances, poses = self._stored_frames()
         for instance_id, record in sorted(self.records.items()):
             region = None if meshing.clip_region == "cube" else self._mesh_region(record)
             slots = [slot for slot, _ in self.keyframes.candidates(instance_id)]
-            free_space = self._free_space_evidence(slots, *frames) if meshing.carve_free_space else None
-            depth = self._depth_evidence(instance_id, slots, *frames) if meshing.refine_to_depth else None
+            free_space = self._free_space_evidence(slots, depth_images, poses) if meshing.carve_free_space else None
+            depth = (self._depth_evidence(instance_id, slots, depth_images, instances, poses)
+                     if meshing.refine_to_depth else None)
             self._extractions[instance_id] = extract(self.group_of(record), record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
                                                      min_component_area_frac=meshing.min_component_area_frac,
@@ -499,8 +502,7 @@ class Mapper:
 
     # The evidence below comes from the frame slots of an object's real keyframes (its buffer and
     # the recent frames that show it; never views synthesised from a library prior).
-    def _free_space_evidence(self, slots: list, depth: np.ndarray, instance: np.ndarray,
-                             pose: np.ndarray) -> FreeSpaceEvidence:
+    def _free_space_evidence(self, slots: list, depth: np.ndarray, pose: np.ndarray) -> FreeSpaceEvidence:
         meshing = self.config.meshing
         return FreeSpaceEvidence([(depth[slot], pose[slot]) for slot in slots], self.intrinsics,
                                  meshing.free_space_tolerance_m, meshing.free_space_window_px,
