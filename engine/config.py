@@ -358,6 +358,23 @@ class MeshingConfig:
     refine_min_cos: float = 0.2
     """Smallest cosine between a vertex's normal and its direction to the camera for a keyframe to
     count (grazing views measure depth poorly)."""
+    cut_at_support: bool = True
+    """Empty every object's occupancy below the horizontal surface it rests on, measured in its
+    keyframes (the table top under a mug, the floor under a chair; engine/support.py), so its mesh
+    closes on that surface instead of reaching under it or stopping open at its box (beyond the
+    paper)."""
+    support_up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """World up (the world frame's convention, docs/conventions.md): supports are horizontal."""
+    support_band_m: float = 0.02
+    """A support must lie within this height of the object's lowest own depth points, metres."""
+    support_contact_m: float = 0.02
+    """Depth points of other labels count as touching the object within this distance of one of
+    its own points, metres."""
+    support_min_points: int = 20
+    """Fewest touching points at one height (over all keyframes) for a support."""
+    support_min_peak_frac: float = 0.5
+    """Smallest share of the touching points that must lie at that height (side contacts and
+    occluders spread over heights)."""
     report_min_training_steps: int = 40
     """An object that ends without a mesh after fewer optimisation steps than this is reported as
     created too late (objects.json, the run summary) rather than as a model with no surface; it
@@ -595,7 +612,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The paper's behaviour wherever this project goes beyond it (issue 13), so its numbers can be
     # reproduced: one entry per extension. Combine with another preset: "fast+paper-faithful".
     "paper-faithful": {
-        "meshing": {"clip_region": "cube", "carve_free_space": False, "refine_to_depth": False},
+        "meshing": {"clip_region": "cube", "carve_free_space": False, "refine_to_depth": False,
+                    "cut_at_support": False},
         "model": {"larger_base_resolutions": []},
         "optim": {"finish_min_steps": 0},
     },

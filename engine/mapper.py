@@ -31,6 +31,7 @@ from engine.objects import ObjectRecord, box_in_cube, cube_transform
 from engine.preprocess import background_by_class, clean_frame
 from engine.priors import ObjectPriors, load_entries, size_class_of_entry
 from engine.size_classes import class_state_key, size_class_for
+from engine.support import SupportEvidence, support_height
 from engine.training import ModelGroup, RayDraw, sync
 from kernels.common.camera import nearest_rigid
 from kernels.host.pointcloud import label_consistent
@@ -479,7 +480,7 @@ class Mapper:
         meshing = self.config.meshing
         self._extractions = {}
         depth_images = instances = poses = None
-        if meshing.carve_free_space or meshing.refine_to_depth:
+        if meshing.carve_free_space or meshing.refine_to_depth or meshing.cut_at_support:
             depth_images, instances, poses = self._stored_frames()
         for instance_id, record in sorted(self.records.items()):
             region = None if meshing.clip_region == "cube" else self._mesh_region(record)
@@ -487,11 +488,13 @@ class Mapper:
             free_space = self._free_space_evidence(slots, depth_images, poses) if meshing.carve_free_space else None
             depth = (self._depth_evidence(instance_id, slots, depth_images, instances, poses)
                      if meshing.refine_to_depth else None)
+            support = (self._support_plane(record, slots, depth_images, instances, poses)
+                       if meshing.cut_at_support else None)
             self._extractions[instance_id] = extract(self.group_of(record), record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
                                                      min_component_area_frac=meshing.min_component_area_frac,
                                                      close_cuts=meshing.close_cuts, free_space=free_space,
-                                                     depth=depth)
+                                                     depth=depth, support_plane=support)
         return {instance_id: extraction.mesh for instance_id, extraction in self._extractions.items()}
 
     def _stored_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -514,6 +517,24 @@ class Mapper:
         # the store keeps poses in float32: nearest_rigid restores what check_rigid accepts
         return DepthEvidence([(depth[slot], instance[slot], nearest_rigid(pose[slot])) for slot in slots],
                              self.intrinsics, instance_id, meshing.refine_max_shift_m, meshing.refine_min_cos)
+
+    def _support_plane(self, record: ObjectRecord, slots: list, depth: np.ndarray, instance: np.ndarray,
+                       pose: np.ndarray) -> tuple | None:
+        """(up, height) of the surface `record`'s object rests on, from its keyframes; None when
+        they show none."""
+        meshing = self.config.meshing
+        up = np.asarray(meshing.support_up, np.float64)
+        up = up / np.linalg.norm(up)
+        evidence = SupportEvidence([(depth[slot], instance[slot], nearest_rigid(pose[slot])) for slot in slots],
+                                   self.intrinsics, record.instance_id, up, meshing.support_band_m,
+                                   meshing.support_contact_m, meshing.support_min_points,
+                                   meshing.support_min_peak_frac)
+        # the object box's world-axis bounds (object = rotation @ world + translation)
+        corners = np.array([[x, y, z] for x in (record.lower[0], record.upper[0])
+                            for y in (record.lower[1], record.upper[1]) for z in (record.lower[2], record.upper[2])])
+        corners_world = (corners - record.translation) @ record.rotation
+        height = support_height(evidence, corners_world.min(axis=0), corners_world.max(axis=0))
+        return None if height is None else (up, height)
 
     def _mesh_region(self, record: ObjectRecord) -> np.ndarray:
         """The part of `record`'s unit cube its mesh may occupy (meshing.clip_region 'box' or
@@ -561,6 +582,8 @@ class Mapper:
                 row["nodes_carved"] = extraction.nodes_carved
                 row["vertices_refined"] = extraction.vertices_refined
                 row["mean_refinement_mm"] = round(1000.0 * extraction.mean_refinement_m, 3)
+                row["support_height_m"] = (None if extraction.support_height_m is None
+                                           else round(extraction.support_height_m, 4))
             rows.append({"instance_id": instance_id, "name": self.object_names.get(instance_id), **row})
         return {"frames": self.frames_seen, "objects": rows,
                 "without_mesh": [row["instance_id"] for row in rows if row["status"] != "mesh"]}

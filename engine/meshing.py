@@ -10,7 +10,8 @@ With free-space evidence (`FreeSpaceEvidence`: the object's keyframes), lattice 
 depth saw through are emptied before marching cubes: a surface cannot stand where a camera saw
 past it to something farther away (floaters, surfaces that bulge towards the camera). With depth
 evidence (`engine.depth_refinement`), the vertices that keyframes show are then moved onto the
-measured depth.
+measured depth. With a support plane (`engine.support`: the surface the object rests on), the
+occupancy below it is emptied first, so the mesh closes on the support instead of reaching under it.
 """
 import dataclasses
 
@@ -19,6 +20,7 @@ import trimesh
 
 from engine.depth_refinement import DepthEvidence, refine_to_depth
 from engine.objects import cube_to_world
+from engine.support import cut_below
 from kernels.host.marching_cubes import OCCUPANCY_LEVEL
 from kernels.warp.marching_cubes import marching_cubes
 from kernels.warp.reprojection import seen_through_counts
@@ -47,6 +49,8 @@ class Extraction:
     """Mesh vertices moved onto the measured depth (depth evidence)."""
     mean_refinement_m: float = 0.0
     """Their mean absolute shift, metres."""
+    support_height_m: float | None = None
+    """Height along up of the support plane the mesh was cut at, metres (None: not cut)."""
 
     def why_empty(self) -> str:
         """Why `mesh` is None, in words (empty string when there is a mesh)."""
@@ -119,7 +123,7 @@ def drop_small_components(mesh: trimesh.Trimesh, min_area_frac: float) -> tuple[
 def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_device: str = "cpu",
             region: np.ndarray | None = None, min_component_area_frac: float = 0.0,
             close_cuts: bool = False, free_space: FreeSpaceEvidence | None = None,
-            depth: DepthEvidence | None = None) -> Extraction:
+            depth: DepthEvidence | None = None, support_plane: tuple | None = None) -> Extraction:
     """The 0.5-level set of one model's occupancy, in world coordinates, vertex-coloured.
 
     region: the part of the model's unit cube to mesh (lower xyz, upper xyz, cube coordinates;
@@ -131,6 +135,8 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     free_space: empty the lattice nodes its views saw through (None: the model's occupancy as is).
     depth: move the vertices its views show onto their depth (`engine.depth_refinement`; None: the
     marching-cubes vertices as they are). Colours are read at the moved vertices.
+    support_plane: (up [3], height m): empty the lattice below this horizontal plane, so the mesh
+    closes on it (`engine.support.cut_below`; None: no cut).
     """
     world_to_cube = group.models.transforms([slot])[0]
     side = lattice_side(world_to_cube, voxel_size_m, max_side)
@@ -145,11 +151,17 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     cube_to_world_map = cube_to_world(world_to_cube)
     lattice_to_world = cube_to_world_map @ lattice_to_cube
     result = Extraction(None, float(occupancy.min()), float(occupancy.max()))
+    nodes_world = grid @ cube_to_world_map[:3, :3].T + cube_to_world_map[:3, 3]
     if free_space is not None:
-        nodes_world = grid @ cube_to_world_map[:3, :3].T + cube_to_world_map[:3, 3]
         free = free_space.free(nodes_world, warp_device).reshape(occupancy.shape)
         result.nodes_carved = int(np.count_nonzero(free & (occupancy > OCCUPANCY_LEVEL)))
         occupancy = np.where(free, np.zeros((), occupancy.dtype), occupancy)
+    if support_plane is not None:
+        up, height = support_plane
+        spacing_m = np.linalg.norm(lattice_to_world[:3, 0])
+        occupancy = cut_below(occupancy, (nodes_world @ np.asarray(up, np.float64)).reshape(occupancy.shape),
+                              height, spacing_m)
+        result.support_height_m = float(height)
     # Unpadded, the surface stops at the lattice's faces: a cut at the box, not a cap.
     vertices, faces = marching_cubes(occupancy, lattice_to_world, pad=close_cuts or not clipped, device=warp_device)
     if len(faces) == 0:

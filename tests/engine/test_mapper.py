@@ -87,6 +87,26 @@ def test_objects_json_lists_every_object_with_its_mesh(full_run, smoke_scene):
     assert report["without_mesh"] == [] and report["frames"] == FRAMES
 
 
+def test_each_mesh_is_cut_at_the_surface_its_object_rests_on(full_run, smoke_scene):
+    """meshing.cut_at_support: the support height each object's keyframes show is its GT mesh's
+    lowest point (the generator lets every object come to rest on its support), and its mesh
+    reaches no lower."""
+    out, result = full_run
+    report = {row["instance_id"]: row for row in json.loads((out / "objects.json").read_text())["objects"]}
+    scene = json.loads((smoke_scene / "seq0" / "scene.json").read_text())
+    on_objects = 0
+    for info, listed in zip(open_sequence(smoke_scene / "seq0").objects, scene["objects"]):
+        height = report[info.instance_id]["support_height_m"]
+        if listed["support"] != "floor":
+            on_objects += 1
+            assert height is not None, f"{info.name} stands on {listed['support']}: no support found"
+        if height is not None:
+            lowest = trimesh.load(info.mesh, force="mesh").bounds[0][2]
+            assert abs(height - lowest) < 0.002, (info.name, height, lowest)
+            assert np.asarray(result.meshes[info.instance_id].vertices)[:, 2].min() > height - 1e-4
+    assert on_objects >= 2
+
+
 def test_meshes_are_clipped_to_the_region_clip_region_names(full_run, smoke_scene):
     """The run's final state re-meshed with each meshing.clip_region: 'box' keeps every vertex in
     the object's box, 'observed' in the box grown over the object's seen voxels, 'cube' (the
