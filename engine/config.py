@@ -734,6 +734,10 @@ def validate(config: MapperConfig) -> None:
         "objects.cloud_min_frames": config.objects.cloud_min_frames,
         "background.cloud_voxel_size_m": config.background.cloud_voxel_size_m,
         "background.cloud_max_voxels": config.background.cloud_max_voxels,
+        "meshing.support_band_m": config.meshing.support_band_m,
+        "meshing.support_contact_m": config.meshing.support_contact_m,
+        "meshing.support_min_points": config.meshing.support_min_points,
+        "meshing.support_min_peak_frac": config.meshing.support_min_peak_frac,
     }
     background = config.background
     if background.model not in BACKGROUND_MODELS:
@@ -782,6 +786,10 @@ def validate(config: MapperConfig) -> None:
     if model.rendered_depth not in RENDERED_DEPTHS:
         raise ConfigError(f"model.rendered_depth: must be one of {', '.join(RENDERED_DEPTHS)}, got "
                           f"{model.rendered_depth!r}")
+    if not math.hypot(*config.meshing.support_up) > 0:
+        raise ConfigError(f"meshing.support_up: must be a non-zero direction, got {list(config.meshing.support_up)}")
+    if not config.meshing.support_min_peak_frac <= 1:
+        raise ConfigError(f"meshing.support_min_peak_frac: must be at most 1, got {config.meshing.support_min_peak_frac}")
     if config.meshing.clip_region not in CLIP_REGIONS:
         raise ConfigError(f"meshing.clip_region: must be one of {', '.join(CLIP_REGIONS)}, got "
                           f"{config.meshing.clip_region!r}")

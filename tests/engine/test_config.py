@@ -77,6 +77,9 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"meshing": {"refine_max_shift_m": -0.01}}, r"meshing.refine_max_shift_m: must be at least 0"),
     ({"meshing": {"refine_min_cos": 1.5}}, r"meshing.refine_min_cos: must lie in \[-1, 1\]"),
     ({"optim": {"finish_min_steps": -1}}, r"optim.finish_min_steps: must be at least 0"),
+    ({"meshing": {"support_up": [0, 0, 0]}}, r"meshing.support_up: must be a non-zero direction"),
+    ({"meshing": {"support_contact_m": 0}}, r"meshing.support_contact_m: must be positive"),
+    ({"meshing": {"support_min_peak_frac": 1.5}}, r"meshing.support_min_peak_frac: must be at most 1"),
     ({"objects": {"cloud_min_component_area_m2": -1}}, r"objects.cloud_min_component_area_m2: must be at least 0"),
     ({"model": {"rendered_depth": "centre"}}, r"model.rendered_depth: must be one of midpoint, sample"),
 ])
