@@ -514,9 +514,8 @@ class Mapper:
     def _depth_evidence(self, instance_id: int, slots: list, depth: np.ndarray, instance: np.ndarray,
                         pose: np.ndarray) -> DepthEvidence:
         meshing = self.config.meshing
-        # the store keeps poses in float32: nearest_rigid restores what check_rigid accepts
-        return DepthEvidence([(depth[slot], instance[slot], nearest_rigid(pose[slot])) for slot in slots],
-                             self.intrinsics, instance_id, meshing.refine_max_shift_m, meshing.refine_min_cos)
+        return DepthEvidence(_labelled_views(slots, depth, instance, pose), self.intrinsics, instance_id,
+                             meshing.refine_max_shift_m, meshing.refine_min_cos)
 
     def _support_plane(self, record: ObjectRecord, slots: list, depth: np.ndarray, instance: np.ndarray,
                        pose: np.ndarray) -> tuple | None:
@@ -525,10 +524,9 @@ class Mapper:
         meshing = self.config.meshing
         up = np.asarray(meshing.support_up, np.float64)
         up = up / np.linalg.norm(up)
-        evidence = SupportEvidence([(depth[slot], instance[slot], nearest_rigid(pose[slot])) for slot in slots],
-                                   self.intrinsics, record.instance_id, up, meshing.support_band_m,
-                                   meshing.support_contact_m, meshing.support_min_points,
-                                   meshing.support_min_peak_frac)
+        evidence = SupportEvidence(_labelled_views(slots, depth, instance, pose), self.intrinsics,
+                                   record.instance_id, up, meshing.support_band_m, meshing.support_contact_m,
+                                   meshing.support_min_points, meshing.support_min_peak_frac)
         # the object box's world-axis bounds (object = rotation @ world + translation)
         corners = np.array([[x, y, z] for x in (record.lower[0], record.upper[0])
                             for y in (record.lower[1], record.upper[1]) for z in (record.lower[2], record.upper[2])])
@@ -595,6 +593,12 @@ class Mapper:
         if self.priors is not None:
             reports["priors.json"] = self.priors.report()
         return reports
+
+
+def _labelled_views(slots: list, depth: np.ndarray, instance: np.ndarray, pose: np.ndarray) -> list:
+    """(depth, instance ids, T_wc) of each frame slot in `slots`."""
+    # the store keeps poses in float32: nearest_rigid restores what check_rigid accepts
+    return [(depth[slot], instance[slot], nearest_rigid(pose[slot])) for slot in slots]
 
 
 def create(config: MapperConfig, sequence, warp_device: str = "cpu") -> Mapper:

@@ -8,11 +8,12 @@ pixels around the object's foot, in the same keyframes.
 
 `support_height` finds it. Its evidence is the depth points of other labels (other objects and the
 background) that touch the object: within `contact_m` of one of the object's own points, in a
-height band around the object's lowest points (`band_m`). A horizontal support shows as a sharp
-peak in those points' heights; side contacts (a neighbour the object leans on, an occluder whose
-edge lies next to the object's in the image but at another depth) spread over heights or have no
-own point within `contact_m`. The support is that peak if it holds at least `min_points` points
-and `min_peak_frac` of the touching points.
+height band around the object's lowest points (`band_m`). A horizontal support puts those points
+at one height, to the depth noise; side contacts (a neighbour the object leans on) spread over
+heights, and an occluder whose edge lies next to the object's in the image but at another depth
+has no point within `contact_m` of it. The support is the median of the densest window of heights
+(2 `peak_half_width_m` wide) if that window holds at least `min_points` points and `min_peak_frac`
+of the touching points.
 
 `cut_below` then intersects the object's occupancy with the half-space above the support:
 occupancy' = min(occupancy, 0.5 + (h - h_support) * slope), h the height along `up`. Below the
