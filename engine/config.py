@@ -86,6 +86,13 @@ class SamplingConfig:
     """Pixels added on each side of the 2D box on top of `box_enlarge_frac`."""
     near_limit_m: float = 0.01
     """No sample closer to the camera than this, metres."""
+    other_objects_free_space_only: bool = True
+    """Rays at pixels of another object sample only the space in front of its measured depth
+    (less `other_object_margin_m`) for the mask term, instead of the paper's Gaussian about it,
+    which also empties this object's occupancy behind the other object, where it may stand (the
+    table under a mug, a neighbour's hidden side); beyond the paper (kernels/reference/sampler.py)."""
+    other_object_margin_m: float = 0.01
+    """How far in front of another object's measured depth those samples end, metres (depth noise)."""
 
 
 @dataclasses.dataclass
@@ -616,6 +623,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                     "cut_at_support": False},
         "model": {"larger_base_resolutions": []},
         "optim": {"finish_min_steps": 0},
+        "sampling": {"other_objects_free_space_only": False},
     },
 }
 
@@ -786,6 +794,8 @@ def validate(config: MapperConfig) -> None:
     if model.rendered_depth not in RENDERED_DEPTHS:
         raise ConfigError(f"model.rendered_depth: must be one of {', '.join(RENDERED_DEPTHS)}, got "
                           f"{model.rendered_depth!r}")
+    if not config.sampling.other_object_margin_m >= 0:
+        raise ConfigError(f"sampling.other_object_margin_m: must be at least 0, got {config.sampling.other_object_margin_m}")
     if not math.hypot(*config.meshing.support_up) > 0:
         raise ConfigError(f"meshing.support_up: must be a non-zero direction, got {list(config.meshing.support_up)}")
     if not config.meshing.support_min_peak_frac <= 1:

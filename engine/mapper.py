@@ -399,7 +399,8 @@ class Mapper:
             keyframe_slots, keyframe_boxes = self.keyframes.schedule(ids, sampling.keyframes_per_step, frame_index,
                                                                      step)
             draw = RayDraw(self.store.arrays(), keyframe_slots, keyframe_boxes, intrinsics,
-                           sampling.surface_band_m / 3.0, self.config.seed, self.step_count, sampling.near_limit_m)
+                           sampling.surface_band_m / 3.0, self.config.seed, self.step_count, sampling.near_limit_m,
+                           sampling.other_object_margin_m if sampling.other_objects_free_space_only else -1.0)
             losses = group.step([record.slot for record in group_records], ids, self.kernel_loss, self.adamw, draw)
             for record in group_records:
                 record.trained_steps += 1

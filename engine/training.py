@@ -65,6 +65,9 @@ class RayDraw:
     """Index of this draw in the run (each step draws other rays)."""
     near_limit_m: float
     """No sample closer to the camera than this, metres."""
+    other_object_margin_m: float = -1.0
+    """Rays at another object's pixels sample only the space in front of its depth less this,
+    metres (`kernels.reference.sampler`); negative: the paper's draw for every pixel."""
 
 
 class StepLosses:
@@ -127,7 +130,7 @@ class ModelGroup:
             fx, fy, cx, cy = draw.intrinsics
             self.sampler(*draw.frames, draw.keyframe_slots, draw.keyframe_boxes, ids_device, slots_device,
                          models.world_to_cube, fx, fy, cx, cy, draw.surface_sigma_m, draw.seed & 0xFFFFFFFF,
-                         draw.step & 0xFFFFFFFF, draw.near_limit_m, *rays)
+                         draw.step & 0xFFFFFFFF, draw.near_limit_m, draw.other_object_margin_m, *rays)
             active[slots] = (draw.keyframe_slots[:, 0] >= 0).astype(np.int32)
         elif rays is None:
             raise ValueError("ModelGroup.step: a ray draw or rays are needed")

@@ -5,7 +5,16 @@ scheduled keyframes (ray r uses keyframe r mod J_k). Each ray picks a pixel unif
 object's enlarged 2D box in that keyframe, so mask and non-mask pixels both supervise the mask
 term. With a valid depth D, S-1 samples follow N(D, sigma) and one is uniform between the box's
 near side and D - 3 sigma; without depth, all S samples are stratified uniformly between the box's
-entry and exit. Samples are sorted. Random numbers come from a counter-based hash of
+entry and exit. Samples are sorted.
+
+Beyond the paper (`other_object_margin` >= 0): a pixel of another object (label > 0, not the
+object's) with a valid depth says only that the space in front of that depth is empty; what lies
+behind the other object is hidden from that pixel. Its S samples are stratified uniformly between
+the box's entry and D - `other_object_margin`, so the mask term (target 0) empties only space the
+pixel saw through; where that interval is empty (the other object in front of the whole box) the
+ray has weight 0. The paper's draw (Gaussian about D) would also push this object's occupancy to
+zero behind the other object, where it may stand: under a mug on the table, or the hidden side of
+a neighbour 2 mm away. Negative: the paper's draw for every pixel. Random numbers come from a counter-based hash of
 (seed, step, object, ray, draw) so every backend and thread schedule draws the same numbers.
 """
 from __future__ import annotations
@@ -45,7 +54,7 @@ def box_interval(origin_cube: np.ndarray, dir_cube: np.ndarray, near_limit: floa
 def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
                 object_keyframes, object_keyframe_boxes, object_instance, object_slot, world_to_cube,
                 rays_per_object: int, samples_per_ray: int, sigma: float, seed: int, step: int,
-                near_limit: float = 0.01):
+                near_limit: float = 0.01, other_object_margin: float = -1.0):
     """Float64 twin of `kernels.taichi.sampler`.
 
     frame_*: the shared keyframe store ([F,H,W,3] uint8, [F,H,W] metres, [F,H,W] ids, [F,4,4] T_wc);
@@ -72,7 +81,8 @@ def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
     pv = pv.astype(np.int64)
     rgb = frame_rgb[slot, pv, pu].astype(np.float64) / 255.0
     depth = frame_depth[slot, pv, pu].astype(np.float64)
-    mask = (frame_instance[slot, pv, pu] == object_instance[:, None]).astype(np.float64)
+    label = frame_instance[slot, pv, pu]
+    mask = (label == object_instance[:, None]).astype(np.float64)
     pose = frame_pose[slot].astype(np.float64)
     cam_dir = np.stack([(pu - cx) / fx, (pv - cy) / fy, np.ones_like(pu, dtype=np.float64)], axis=-1)
     direction = np.einsum("krij,krj->kri", pose[..., :3, :3], cam_dir)
@@ -95,6 +105,12 @@ def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
     with_depth = np.concatenate([surface, front[..., None]], axis=-1)
     stratified = entry[..., None] + (exit_ - entry)[..., None] * (draws + xi) / S
     t = np.where(has_depth[..., None], with_depth, stratified)
+    if other_object_margin >= 0:
+        other_object = has_depth & (label > 0) & (label != object_instance[:, None])
+        front_of_other = entry[..., None] + (np.maximum(depth - other_object_margin, entry) - entry)[..., None] \
+            * (draws + xi) / S
+        t = np.where(other_object[..., None], front_of_other, t)
+        hidden_box = other_object & (depth - other_object_margin <= entry)
     t = np.sort(np.maximum(t, near_limit), axis=-1)
     outputs = {
         "ray_origin": np.broadcast_to(origin, (K, R, 3)),
@@ -103,7 +119,7 @@ def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
         "target_rgb": rgb,
         "target_depth": np.where(has_depth, depth, 0.0),
         "target_mask": mask,
-        "ray_weight": np.ones((K, R)),
+        "ray_weight": np.where(hidden_box, 0.0, 1.0) if other_object_margin >= 0 else np.ones((K, R)),
     }
     # Padding rays (objects with no scheduled keyframe) are all zeros.
     return {name: np.where(valid.reshape(valid.shape + (1,) * (value.ndim - 2)), value, 0.0)

@@ -65,7 +65,7 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32) -> RaySampler:
         object_slot: ti.types.ndarray(dtype=ti.i32, ndim=1),
         world_to_cube: ti.types.ndarray(dtype=dtype, ndim=3),
         fx: ti.f64, fy: ti.f64, cx: ti.f64, cy: ti.f64,
-        sigma: ti.f64, seed: ti.u32, step: ti.u32, near_limit: ti.f64,
+        sigma: ti.f64, seed: ti.u32, step: ti.u32, near_limit: ti.f64, other_object_margin: ti.f64,
         ray_origin: ti.types.ndarray(dtype=dtype, ndim=3),
         ray_dir: ti.types.ndarray(dtype=dtype, ndim=3),
         sample_t: ti.types.ndarray(dtype=dtype, ndim=3),
@@ -130,7 +130,16 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32) -> RaySampler:
                 entry = ti.max(entry, near_limit)
                 exit_ = ti.max(exit_, entry)
                 t = ti.Vector([0.0] * S, dt=ti.f64)
-                if depth > 0.0:
+                label = frame_instance[slot, pv, pu]
+                weight = 1.0
+                if depth > 0.0 and other_object_margin >= 0.0 and label > 0 and label != object_instance[k]:
+                    front_end = ti.max(depth - other_object_margin, entry)
+                    if front_end <= entry:  # the other object hides the whole box: nothing seen through
+                        weight = 0.0
+                    for s in ti.static(range(S)):
+                        xi = hashed_uniform(seed, step, ku, kr, ti.u32(2 + s))
+                        t[s] = entry + (front_end - entry) * (s + xi) / S
+                elif depth > 0.0:
                     for s in ti.static(range(S - 1)):
                         xi = hashed_uniform(seed, step, ku, kr, ti.u32(2 + s))
                         xi2 = hashed_uniform(seed, step, ku, kr, ti.u32(2 + S + s))
@@ -157,8 +166,8 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32) -> RaySampler:
                     ray_dir[k, r, c] = ti.cast(direction[c], dtype)
                     target_rgb[k, r, c] = ti.cast(frame_rgb[slot, pv, pu, c], dtype) / 255.0
                 target_depth[k, r] = ti.cast(ti.max(depth, 0.0), dtype)
-                target_mask[k, r] = ti.cast(1.0 if frame_instance[slot, pv, pu] == object_instance[k] else 0.0, dtype)
-                ray_weight[k, r] = 1.0
+                target_mask[k, r] = ti.cast(1.0 if label == object_instance[k] else 0.0, dtype)
+                ray_weight[k, r] = ti.cast(weight, dtype)
 
     return RaySampler(sample_rays)
 

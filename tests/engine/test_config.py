@@ -77,6 +77,7 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"meshing": {"refine_max_shift_m": -0.01}}, r"meshing.refine_max_shift_m: must be at least 0"),
     ({"meshing": {"refine_min_cos": 1.5}}, r"meshing.refine_min_cos: must lie in \[-1, 1\]"),
     ({"optim": {"finish_min_steps": -1}}, r"optim.finish_min_steps: must be at least 0"),
+    ({"sampling": {"other_object_margin_m": -0.01}}, r"sampling.other_object_margin_m: must be at least 0"),
     ({"meshing": {"support_up": [0, 0, 0]}}, r"meshing.support_up: must be a non-zero direction"),
     ({"meshing": {"support_contact_m": 0}}, r"meshing.support_contact_m: must be positive"),
     ({"meshing": {"support_min_peak_frac": 1.5}}, r"meshing.support_min_peak_frac: must be at most 1"),
@@ -96,10 +97,14 @@ def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
     assert default.meshing.refine_to_depth and not faithful.meshing.refine_to_depth
     assert (default.model.larger_base_resolutions, faithful.model.larger_base_resolutions) == ((32, 48), ())
     assert (default.optim.finish_min_steps, faithful.optim.finish_min_steps) == (100, 0)
+    assert default.meshing.cut_at_support and not faithful.meshing.cut_at_support
+    assert default.sampling.other_objects_free_space_only and not faithful.sampling.other_objects_free_space_only
     # Everything else is the fast preset's.
     assert dataclasses.replace(faithful, meshing=default.meshing,
                                model=dataclasses.replace(faithful.model, larger_base_resolutions=(32, 48)),
-                               optim=dataclasses.replace(faithful.optim, finish_min_steps=100)) == default
+                               optim=dataclasses.replace(faithful.optim, finish_min_steps=100),
+                               sampling=dataclasses.replace(faithful.sampling,
+                                                            other_objects_free_space_only=True)) == default
     with pytest.raises(ConfigError, match="unknown preset 'fats'"):
         load_config(preset="fast+fats")
 

@@ -42,7 +42,7 @@ def _schedule(rng, objects=4, max_keyframes=6, frames=3, height=48, width=64):
     return keyframes, boxes, instance, slots, world_to_cube
 
 
-def _run(dtype, store, schedule, rays, seed, step, sigma=0.05 / 3):
+def _run(dtype, store, schedule, rays, seed, step, sigma=0.05 / 3, margin=-1.0):
     runtime.init(os.environ.get("PRIORMAP_TEST_BACKEND", "cpu"))
     rgb, depth, instance, pose = store
     keyframes, boxes, object_instance, object_slot, world_to_cube = schedule
@@ -55,17 +55,18 @@ def _run(dtype, store, schedule, rays, seed, step, sigma=0.05 / 3):
         device = ti.ndarray(kind, host.shape)
         device.from_numpy(host)
         arrays.append(device)
-    build_sampler(S, dtype)(*arrays, w2c, *INTRINSICS, sigma, seed, step, 0.01, *batch.arrays())
+    build_sampler(S, dtype)(*arrays, w2c, *INTRINSICS, sigma, seed, step, 0.01, margin, *batch.arrays())
     return batch.to_numpy()
 
 
+@pytest.mark.parametrize("margin", [-1.0, 0.01])
 @pytest.mark.parametrize("dtype,tolerance", [(ti.f64, 1e-9), (ti.f32, 2e-5)])
-def test_sampler_matches_reference(dtype, tolerance):
+def test_sampler_matches_reference(dtype, tolerance, margin):
     rng = np.random.default_rng(3)
     store, schedule = _store(rng), _schedule(rng)
-    got = _run(dtype, store, schedule, rays=200, seed=11, step=5)
+    got = _run(dtype, store, schedule, rays=200, seed=11, step=5, margin=margin)
     want = reference.sample_rays(*store, INTRINSICS, *schedule, rays_per_object=200, samples_per_ray=S,
-                                 sigma=0.05 / 3, seed=11, step=5)
+                                 sigma=0.05 / 3, seed=11, step=5, other_object_margin=margin)
     for name, value in want.items():
         scale = max(1.0, float(np.abs(value).max()))
         np.testing.assert_allclose(got[name], value, atol=tolerance * scale, err_msg=name)
@@ -98,3 +99,44 @@ def test_sampler_is_deterministic_and_step_dependent():
     other = _run(ti.f32, store, schedule, rays=64, seed=2, step=8)
     assert all(np.array_equal(first[k], again[k]) for k in first)
     assert not np.array_equal(first["sample_t"], other["sample_t"])
+
+
+def _pixel_labels(store, batch):
+    """The instance label of each ray's pixel, recovered from its origin (which keyframe) and
+    direction (which pixel)."""
+    _, _, instance, pose = store
+    origin, direction = batch["ray_origin"], batch["ray_dir"]
+    slot = np.argmin(np.linalg.norm(origin[..., None, :] - pose[:, :3, 3].astype(np.float64), axis=-1), axis=-1)
+    cam = np.einsum("krji,krj->kri", pose[slot][..., :3, :3].astype(np.float64), direction)
+    fx, fy, cx, cy = INTRINSICS
+    z = np.where(batch["ray_weight"] > 0, cam[..., 2], 1.0)  # padding rays have no direction
+    pu = np.clip(np.rint(fx * cam[..., 0] / z + cx), 0, instance.shape[2] - 1).astype(int)
+    pv = np.clip(np.rint(fy * cam[..., 1] / z + cy), 0, instance.shape[1] - 1).astype(int)
+    return instance[slot, pv, pu]
+
+
+def test_rays_at_other_objects_pixels_sample_only_the_space_in_front_of_their_depth():
+    """With other_object_margin >= 0, a ray at a pixel of another object (label > 0, not the
+    object's, valid depth) has every sample between the box's entry and depth - margin; rays at
+    the object's own pixels, background pixels (label 0) and pixels without depth draw as before."""
+    rng = np.random.default_rng(6)
+    store, schedule = _store(rng), _schedule(rng)
+    margin = 0.03
+    paper = _run(ti.f64, store, schedule, rays=2000, seed=1, step=0)
+    free = _run(ti.f64, store, schedule, rays=2000, seed=1, step=0, margin=margin)
+    object_instance = schedule[2]
+    label = _pixel_labels(store, free)
+    depth, weight = free["target_depth"], free["ray_weight"]
+    assert np.array_equal((label == object_instance[:, None])[weight > 0], free["target_mask"][weight > 0] == 1)
+    active = paper["ray_weight"] > 0
+    other = active & (depth > 0) & (label > 0) & (label != object_instance[:, None])
+    hidden = other & (weight == 0)  # the other object lies in front of the whole box: no ray
+    assert hidden.any() and np.all(weight[active & ~other] == 1)
+    other &= ~hidden
+    unchanged = active & ~other & ~hidden
+    assert other.sum() > 1000 and unchanged.sum() > 1000
+    assert np.all(free["sample_t"][other] <= (depth[other] - margin)[:, None] + 1e-12)
+    # the paper's draw puts samples about the depth, behind it too
+    assert np.mean(paper["sample_t"][other] > depth[other][:, None]) > 0.3
+    assert np.array_equal(free["sample_t"][unchanged], paper["sample_t"][unchanged])
+    assert np.array_equal(free["target_mask"], paper["target_mask"])
