@@ -12,7 +12,8 @@ object's) with a valid depth says only that the space in front of that depth is 
 behind the other object is hidden from that pixel. Its S samples are stratified uniformly between
 the box's entry and D - `other_object_margin`, so the mask term (target 0) empties only space the
 pixel saw through; where that interval is empty (the other object in front of the whole box) the
-ray has weight 0. The paper's draw (Gaussian about D) would also push this object's occupancy to
+ray has weight 0, as has a ray at another object's pixel without depth (it says only that
+something stands in front at an unknown depth). The paper's draw (Gaussian about D) would also push this object's occupancy to
 zero behind the other object, where it may stand: under a mug on the table, or the hidden side of
 a neighbour 2 mm away. Negative: the paper's draw for every pixel. Random numbers come from a counter-based hash of
 (seed, step, object, ray, draw) so every backend and thread schedule draws the same numbers.
@@ -106,11 +107,12 @@ def sample_rays(frame_rgb, frame_depth, frame_instance, frame_pose, intrinsics,
     stratified = entry[..., None] + (exit_ - entry)[..., None] * (draws + xi) / S
     t = np.where(has_depth[..., None], with_depth, stratified)
     if other_object_margin >= 0:
-        other_object = has_depth & (label > 0) & (label != object_instance[:, None])
+        another = (label > 0) & (label != object_instance[:, None])
+        other_object = has_depth & another
         front_of_other = entry[..., None] + (np.maximum(depth - other_object_margin, entry) - entry)[..., None] \
             * (draws + xi) / S
         t = np.where(other_object[..., None], front_of_other, t)
-        hidden_box = other_object & (depth - other_object_margin <= entry)
+        hidden_box = (other_object & (depth - other_object_margin <= entry)) | (another & ~has_depth)
     t = np.sort(np.maximum(t, near_limit), axis=-1)
     outputs = {
         "ray_origin": np.broadcast_to(origin, (K, R, 3)),

@@ -132,7 +132,10 @@ def build_sampler(samples_per_ray: int, dtype=ti.f32) -> RaySampler:
                 t = ti.Vector([0.0] * S, dt=ti.f64)
                 label = frame_instance[slot, pv, pu]
                 weight = 1.0
-                if depth > 0.0 and other_object_margin >= 0.0 and label > 0 and label != object_instance[k]:
+                other_object = other_object_margin >= 0.0 and label > 0 and label != object_instance[k]
+                if other_object and depth <= 0.0:  # another object, at an unknown depth: nothing known
+                    weight = 0.0
+                if depth > 0.0 and other_object:
                     front_end = ti.max(depth - other_object_margin, entry)
                     if front_end <= entry:  # the other object hides the whole box: nothing seen through
                         weight = 0.0

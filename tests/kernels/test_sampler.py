@@ -117,8 +117,8 @@ def _pixel_labels(store, batch):
 
 def test_rays_at_other_objects_pixels_sample_only_the_space_in_front_of_their_depth():
     """With other_object_margin >= 0, a ray at a pixel of another object (label > 0, not the
-    object's, valid depth) has every sample between the box's entry and depth - margin; rays at
-    the object's own pixels, background pixels (label 0) and pixels without depth draw as before."""
+    object's, valid depth) has every sample between the box's entry and depth - margin (weight 0
+    without depth); rays at the object's own pixels and background pixels (label 0) draw as before."""
     rng = np.random.default_rng(6)
     store, schedule = _store(rng), _schedule(rng)
     margin = 0.03
@@ -129,11 +129,13 @@ def test_rays_at_other_objects_pixels_sample_only_the_space_in_front_of_their_de
     depth, weight = free["target_depth"], free["ray_weight"]
     assert np.array_equal((label == object_instance[:, None])[weight > 0], free["target_mask"][weight > 0] == 1)
     active = paper["ray_weight"] > 0
-    other = active & (depth > 0) & (label > 0) & (label != object_instance[:, None])
+    another = active & (label > 0) & (label != object_instance[:, None])
+    assert np.all(weight[another & (depth == 0)] == 0), "another object at an unknown depth: no ray"
+    other = another & (depth > 0)
     hidden = other & (weight == 0)  # the other object lies in front of the whole box: no ray
-    assert hidden.any() and np.all(weight[active & ~other] == 1)
+    assert hidden.any() and np.all(weight[active & ~another] == 1)
     other &= ~hidden
-    unchanged = active & ~other & ~hidden
+    unchanged = active & ~another
     assert other.sum() > 1000 and unchanged.sum() > 1000
     assert np.all(free["sample_t"][other] <= (depth[other] - margin)[:, None] + 1e-12)
     # the paper's draw puts samples about the depth, behind it too
