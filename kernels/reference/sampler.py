@@ -12,11 +12,13 @@ object's) with a valid depth says only that the space in front of that depth is 
 behind the other object is hidden from that pixel. Its S samples are stratified uniformly between
 the box's entry and D - `other_object_margin`, so the mask term (target 0) empties only space the
 pixel saw through; where that interval is empty (the other object in front of the whole box) the
-ray has weight 0, as has a ray at another object's pixel without depth (it says only that
-something stands in front at an unknown depth). The paper's draw (Gaussian about D) would also push this object's occupancy to
+ray has weight 0, as has a ray at another object's pixel without depth (something stands in front,
+at an unknown depth). The paper's draw (Gaussian about D) also pushes this object's occupancy to
 zero behind the other object, where it may stand: under a mug on the table, or the hidden side of
-a neighbour 2 mm away. Negative: the paper's draw for every pixel. Random numbers come from a counter-based hash of
-(seed, step, object, ray, draw) so every backend and thread schedule draws the same numbers.
+a neighbour 2 mm away. Negative: the paper's draw for every pixel.
+
+Random numbers come from a counter-based hash of (seed, step, object, ray, draw) so every backend
+and thread schedule draws the same numbers.
 """
 from __future__ import annotations
 
