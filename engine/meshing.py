@@ -151,7 +151,8 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     cube_to_world_map = cube_to_world(world_to_cube)
     lattice_to_world = cube_to_world_map @ lattice_to_cube
     result = Extraction(None, float(occupancy.min()), float(occupancy.max()))
-    nodes_world = grid @ cube_to_world_map[:3, :3].T + cube_to_world_map[:3, 3]
+    if free_space is not None or support_plane is not None:
+        nodes_world = grid @ cube_to_world_map[:3, :3].T + cube_to_world_map[:3, 3]
     if free_space is not None:
         free = free_space.free(nodes_world, warp_device).reshape(occupancy.shape)
         result.nodes_carved = int(np.count_nonzero(free & (occupancy > OCCUPANCY_LEVEL)))
