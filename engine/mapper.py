@@ -27,7 +27,7 @@ from engine.depth_refinement import DepthEvidence
 from engine.meshing import FreeSpaceEvidence, extract, extract_mesh
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.object_report import OBJECTS_REPORT, Sighting, object_status, record_sightings
-from engine.objects import ObjectRecord, box_in_cube, cube_transform
+from engine.objects import ObjectRecord, box_corners, box_in_cube, cube_transform
 from engine.preprocess import background_by_class, clean_frame
 from engine.priors import ObjectPriors, load_entries, size_class_of_entry
 from engine.size_classes import class_state_key, size_class_for
@@ -529,9 +529,7 @@ class Mapper:
                                    record.instance_id, up, meshing.support_band_m, meshing.support_contact_m,
                                    meshing.support_min_points, meshing.support_min_peak_frac)
         # the object box's world-axis bounds (object = rotation @ world + translation)
-        corners = np.array([[x, y, z] for x in (record.lower[0], record.upper[0])
-                            for y in (record.lower[1], record.upper[1]) for z in (record.lower[2], record.upper[2])])
-        corners_world = (corners - record.translation) @ record.rotation
+        corners_world = (box_corners(record.lower, record.upper) - record.translation) @ record.rotation
         height = support_height(evidence, corners_world.min(axis=0), corners_world.max(axis=0))
         return None if height is None else (up, height)
 

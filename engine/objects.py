@@ -86,14 +86,18 @@ def cube_transform(lower, upper, rotation=None, translation=None) -> np.ndarray:
     return transform
 
 
+def box_corners(lower, upper) -> np.ndarray:
+    """The 8 corners [8, 3] (float64) of the axis-aligned box [lower, upper]."""
+    return np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1])
+                     for z in (lower[2], upper[2])], np.float64)
+
+
 def box_in_cube(object_to_cube: np.ndarray, lower, upper) -> np.ndarray:
     """(lower xyz, upper xyz) [6] of the object-frame box [lower, upper] in the cube coordinates of
     the 3x4 object -> cube map (the bounds of its 8 mapped corners, clipped to the unit cube): the
     part of the cube that render_image should sample."""
     object_to_cube = np.asarray(object_to_cube, np.float64)
-    corners = np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1])
-                        for z in (lower[2], upper[2])], np.float64)
-    mapped = corners @ object_to_cube[:, :3].T + object_to_cube[:, 3]
+    mapped = box_corners(lower, upper) @ object_to_cube[:, :3].T + object_to_cube[:, 3]
     return np.concatenate([np.clip(mapped.min(axis=0), 0.0, 1.0), np.clip(mapped.max(axis=0), 0.0, 1.0)])
 
 

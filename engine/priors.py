@@ -32,7 +32,7 @@ from engine.library.descriptor import HandcraftedDescriptor
 from engine.library.matching import AutoMatcher, GroundTruthMatcher, ObjectObservation, PriorMatch
 from engine.library.model_views import render_model
 from engine.library.store import Library, LibraryError
-from engine.objects import box_in_cube
+from engine.objects import box_corners, box_in_cube
 from kernels.spec import ModelSpec
 
 
@@ -158,10 +158,7 @@ class ObjectPriors:
         poses = entry.keyframe_poses
         count = min(self.config.synthesis_views, len(poses))
         chosen = np.unique(np.round(np.linspace(0, len(poses) - 1, count)).astype(int)) if count else []
-        corners = np.array([[x, y, z] for x in (entry.box_lower[0], entry.box_upper[0])
-                            for y in (entry.box_lower[1], entry.box_upper[1])
-                            for z in (entry.box_lower[2], entry.box_upper[2])])
-        corners_world = corners @ T_world_entry[:3, :3].T + T_world_entry[:3, 3]
+        corners_world = box_corners(entry.box_lower, entry.box_upper) @ T_world_entry[:3, :3].T + T_world_entry[:3, 3]
         box = box_in_cube(entry.model.object_to_cube, entry.box_lower, entry.box_upper)
         width, height = self.intrinsics.width, self.intrinsics.height
         views = []
