@@ -28,7 +28,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kernels.common.camera import Intrinsics, pixel_rays
+from kernels.common.camera import Intrinsics, backproject_with_pixels
 from kernels.host.marching_cubes import OCCUPANCY_LEVEL
 
 SLOPE_PER_SPACING = 0.45
@@ -70,11 +70,9 @@ def _points(evidence: SupportEvidence, footprint_lower: np.ndarray, footprint_up
     world-axis box [footprint_lower, footprint_upper], world frame."""
     own, other = [], []
     for depth, instance, T_wc in evidence.views:
-        v, u = np.nonzero(depth > 0)
-        origins, directions = pixel_rays(evidence.intrinsics, T_wc, u, v)
-        points = origins + directions * depth[v, u][:, None].astype(np.float64)
+        points, pixels = backproject_with_pixels(depth, evidence.intrinsics, T_wc)
         inside = np.all((points >= footprint_lower) & (points <= footprint_upper), axis=1)
-        is_own = instance[v, u] == evidence.instance_id
+        is_own = instance.reshape(-1)[pixels] == evidence.instance_id
         own.append(points[inside & is_own])
         other.append(points[inside & ~is_own])
     return np.concatenate(own) if own else np.zeros((0, 3)), np.concatenate(other) if other else np.zeros((0, 3))
