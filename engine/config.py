@@ -177,6 +177,14 @@ class ObjectConfig:
     """Once an object exists, a frame counts for it (grows its cloud and box, makes it visible to
     the keyframe policy) with this many mask pixels (0: min_mask_pixels, the paper); partial,
     occluded views of a small object then still grow it."""
+    min_accumulated_pixels: int = 500
+    """An instance whose mask never reaches min_mask_pixels in a frame (small, far, mostly hidden)
+    is created anyway once its mask pixels, summed over its frames of at least
+    `min_sighting_pixels`, reach this many; it then counts on every such frame (0 = off, the
+    paper: only a frame of min_mask_pixels creates an object)."""
+    min_sighting_pixels: int = 20
+    """Fewest mask pixels of a frame that add to that sum and count for an object so created
+    (smaller specks are label noise)."""
     box_margin_frac: float = 0.1
     """A grown box covers the new points plus this fraction of its extent."""
     voxel_size_m: float = 0.01
@@ -226,6 +234,8 @@ class ObjectConfig:
         """Settings of the objects' voxel clouds and boxes (kernels.warp.pointcloud)."""
         return ObjectCloudConfig(voxel_size=self.voxel_size_m, max_voxels=self.cloud_max_voxels,
                                  min_mask_pixels=self.min_mask_pixels, min_growth_pixels=self.min_growth_pixels,
+                                 min_accumulated_pixels=self.min_accumulated_pixels,
+                                 min_sighting_pixels=self.min_sighting_pixels,
                                  edge_window=self.cloud_edge_window_px,
                                  edge_jump=self.cloud_edge_jump_m, edge_gap=self.cloud_edge_gap_px,
                                  min_frames=self.cloud_min_frames,
@@ -277,9 +287,11 @@ class BackgroundConfig:
     def cloud(self, objects: ObjectConfig):
         """Settings of the background's voxel cloud: the objects' with this coarser voxel and capacity,
         without the label vote (its one id is everything that is not an object, and the objects
-        standing on it would outvote the floor beneath them)."""
+        standing on it would outvote the floor beneath them) and without creation by summed
+        sightings (the background is in view from the first frames)."""
         return dataclasses.replace(objects.cloud(), voxel_size=self.cloud_voxel_size_m,
-                                   max_voxels=self.cloud_max_voxels, max_foreign_ratio=0.0)
+                                   max_voxels=self.cloud_max_voxels, max_foreign_ratio=0.0,
+                                   min_accumulated_pixels=0)
 
 
 @dataclasses.dataclass
@@ -622,6 +634,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "meshing": {"clip_region": "cube", "carve_free_space": False, "refine_to_depth": False,
                     "cut_at_support": False},
         "model": {"larger_base_resolutions": []},
+        "objects": {"min_accumulated_pixels": 0},
         "optim": {"finish_min_steps": 0},
         "sampling": {"other_objects_free_space_only": False},
     },
@@ -735,6 +748,7 @@ def validate(config: MapperConfig) -> None:
         "keyframes.buffer_size": config.keyframes.buffer_size,
         "optim.steps_per_frame": config.optim.steps_per_frame,
         "objects.min_mask_pixels": config.objects.min_mask_pixels,
+        "objects.min_sighting_pixels": config.objects.min_sighting_pixels,
         "objects.voxel_size_m": config.objects.voxel_size_m,
         "meshing.voxel_size_m": config.meshing.voxel_size_m,
         "objects.cloud_max_voxels": config.objects.cloud_max_voxels,
@@ -774,6 +788,9 @@ def validate(config: MapperConfig) -> None:
             raise ConfigError(f"{name}: must be 0 (never) or a positive number of frames, got {value}")
     if not config.meshing.clip_margin_m >= 0:
         raise ConfigError(f"meshing.clip_margin_m: must be at least 0, got {config.meshing.clip_margin_m}")
+    if config.objects.min_accumulated_pixels < 0:
+        raise ConfigError(f"objects.min_accumulated_pixels: must be 0 (off) or a number of pixels, got "
+                          f"{config.objects.min_accumulated_pixels}")
     if config.objects.min_growth_pixels < 0:
         raise ConfigError(f"objects.min_growth_pixels: must be 0 (min_mask_pixels) or a number of pixels, got "
                           f"{config.objects.min_growth_pixels}")

@@ -289,10 +289,11 @@ class Mapper:
 
         start = time.perf_counter()
         report = self.clouds.integrate(depth, instance, self.intrinsics, frame.T_wc)
-        record_sightings(self.sightings, frame_index, report.pixel_counts, config.objects.min_mask_pixels)
+        record_sightings(self.sightings, frame_index, report.pixel_counts, config.objects)
         created, grew = self._update_boxes(self.clouds, report.grew, frame_index, False)
+        counted = set(int(i) for i in report.counted)
         skipped = {int(i): int(n) for i, n in report.pixel_counts.items()
-                   if n < config.objects.min_mask_pixels and int(i) not in self.records}
+                   if n < config.objects.min_mask_pixels and int(i) not in self.records and int(i) not in counted}
         background_ids = []
         if self.background_group is not None:
             background_mask = ((instance == BACKGROUND_ID) & (depth > 0)).astype(np.int32)
@@ -371,8 +372,11 @@ class Mapper:
         for instance_id, pixels in skipped.items():
             if instance_id not in self._skipped_reported:
                 self._skipped_reported.add(instance_id)
+                objects = self.config.objects
+                later = (f"; created once its frames of >= {objects.min_sighting_pixels} pixels sum to "
+                         f"{objects.min_accumulated_pixels}" if objects.min_accumulated_pixels > 0 else "")
                 lines.append(f"instance {instance_id} skipped: {pixels} mask pixels < "
-                             f"{self.config.objects.min_mask_pixels} (logged once per instance)")
+                             f"{objects.min_mask_pixels}{later} (logged once per instance)")
         return lines
 
     def _optimise(self, frame_index: int, step: int, records: list[ObjectRecord], read_losses: bool) -> dict:

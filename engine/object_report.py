@@ -3,7 +3,9 @@
 An object can end without a mesh for one of these reasons (`status` in objects.json):
 
   never_in_view          a ground-truth object no frame's instance mask shows
-  below_pixel_threshold  its mask never reached `objects.min_mask_pixels` in a frame
+  below_pixel_threshold  its mask never reached `objects.min_mask_pixels` in a frame, nor did its
+                         frames of `objects.min_sighting_pixels` or more sum to
+                         `objects.min_accumulated_pixels`
   box_not_confirmed      its mask reached the threshold, but its voxels never got a box (a voxel
                          counts once seen in `objects.cloud_min_frames` frames): no model was made
   too_few_steps          a model was made, too late to train: fewer than
@@ -32,22 +34,26 @@ class Sighting:
     frames_over_threshold: int = 0
     """Frames whose mask holds at least `objects.min_mask_pixels` of its pixels."""
     max_mask_pixels: int = 0
+    sighting_pixels: int = 0
+    """Mask pixels summed over the frames that hold at least `objects.min_sighting_pixels`."""
 
-    def add(self, frame_index: int, pixels: int, min_mask_pixels: int) -> None:
+    def add(self, frame_index: int, pixels: int, min_mask_pixels: int, min_sighting_pixels: int) -> None:
         self.last_frame = frame_index
         self.frames_in_view += 1
         self.frames_over_threshold += int(pixels >= min_mask_pixels)
         self.max_mask_pixels = max(self.max_mask_pixels, int(pixels))
+        self.sighting_pixels += int(pixels) if pixels >= min_sighting_pixels else 0
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def record_sightings(sightings: dict[int, Sighting], frame_index: int, pixel_counts: dict, min_mask_pixels: int):
-    """Add one frame's mask pixel counts (instance id -> pixels) to `sightings` (in place)."""
+def record_sightings(sightings: dict[int, Sighting], frame_index: int, pixel_counts: dict, objects) -> None:
+    """Add one frame's mask pixel counts (instance id -> pixels) to `sightings` (in place); objects:
+    the run's ObjectConfig."""
     for instance_id, pixels in pixel_counts.items():
         sighting = sightings.setdefault(int(instance_id), Sighting(frame_index, frame_index))
-        sighting.add(frame_index, int(pixels), min_mask_pixels)
+        sighting.add(frame_index, int(pixels), objects.min_mask_pixels, objects.min_sighting_pixels)
 
 
 def object_status(sighting: Sighting | None, record, has_mesh: bool, why_empty: str, frames: int, config) -> dict:
@@ -64,9 +70,12 @@ def object_status(sighting: Sighting | None, record, has_mesh: bool, why_empty: 
     elif record is None and sighting is None:
         status, reason = "never_in_view", "no frame's instance mask shows it"
     elif record is None and sighting.frames_over_threshold == 0:
+        objects = config.objects
+        summed = (f"; its frames of {objects.min_sighting_pixels} pixels or more sum to {sighting.sighting_pixels} "
+                  f"(< {objects.min_accumulated_pixels})" if objects.min_accumulated_pixels > 0 else "")
         status, reason = "below_pixel_threshold", (f"its mask never reached {threshold} pixels "
                                                    f"(at most {sighting.max_mask_pixels}, in view in "
-                                                   f"{sighting.frames_in_view} frames)")
+                                                   f"{sighting.frames_in_view} frames){summed}")
     elif record is None:
         status, reason = "box_not_confirmed", (f"its mask reached {threshold} pixels in "
                                                f"{sighting.frames_over_threshold} frames, but its voxels never "

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kernels.common.instances import count_mask_pixels
+from kernels.common.instances import MAX_INSTANCE_ID, mask_pixel_counts
 from kernels.host.boxes import BOX_MARGIN
 from kernels.common.inputs import as_pose
 
@@ -30,6 +30,13 @@ class ObjectCloudConfig:
     min_growth_pixels: int = 0
     """Once an object exists, a frame counts for it with this many mask pixels (0: min_mask_pixels,
     the paper): partial, occluded views still grow its cloud and box."""
+    min_accumulated_pixels: int = 0
+    """An id whose mask never reached min_mask_pixels in a frame starts its cloud anyway once its
+    mask pixels, summed over the frames that hold at least `min_sighting_pixels` of them, reach
+    this many (0 = off, the paper: one frame must reach min_mask_pixels). `SightingTally`."""
+    min_sighting_pixels: int = 20
+    """Fewest mask pixels of a frame that add to an id's sum, and that count for an object started
+    by that sum (it never has min_mask_pixels in a frame): smaller specks are label noise."""
     edge_window: int = 2
     """Widest band behind an object's own depth edge that is dropped, pixels (0 = keep every pixel;
     `kernels.reference.pointcloud.behind_own_edge`)."""
@@ -60,10 +67,6 @@ class ObjectCloudConfig:
     max_coarsenings: int = 16
     """Most voxel-size doublings of one object before an error (a guard against absurd input)."""
 
-    def counted(self, instance, known) -> tuple[dict[int, int], np.ndarray]:
-        """`count_mask_pixels` of a frame under these thresholds; known: id -> whether it has a cloud."""
-        return count_mask_pixels(instance, self.min_mask_pixels, known, self.min_growth_pixels or None)
-
     def __post_init__(self):
         if not self.voxel_size > 0:
             raise ValueError(f"voxel_size must be positive metres, got {self.voxel_size}")
@@ -71,6 +74,9 @@ class ObjectCloudConfig:
             raise ValueError(f"max_voxels must be >= 8, got {self.max_voxels}")
         if self.min_growth_pixels < 0:
             raise ValueError(f"min_growth_pixels must be >= 0, got {self.min_growth_pixels}")
+        if self.min_accumulated_pixels < 0 or self.min_sighting_pixels < 1:
+            raise ValueError(f"min_accumulated_pixels must be >= 0 (0 = off) and min_sighting_pixels >= 1, got "
+                             f"{self.min_accumulated_pixels} and {self.min_sighting_pixels}")
         if self.min_mask_pixels < 1 or self.min_frames < 1 or not 0 <= self.min_neighbours <= 26:
             raise ValueError("min_mask_pixels, min_frames must be >= 1 and min_neighbours in [0, 26]")
         if not 0 <= self.min_component_fraction <= 1:
@@ -85,6 +91,60 @@ class ObjectCloudConfig:
             raise ValueError(f"max_foreign_ratio must be >= 0 (0 = off), got {self.max_foreign_ratio}")
 
 
+class SightingTally:
+    """Which ids a frame counts for (their pixels are integrated into their clouds), and the running
+    sums behind `ObjectCloudConfig.min_accumulated_pixels`. Shared by both cloud twins, so they
+    count alike; its arrays are part of a cloud set's state (a resumed run counts identically).
+
+    An id with a cloud counts at `min_growth_pixels` (0: min_mask_pixels), or at
+    `min_sighting_pixels` if its cloud was started by its sum. An id without one counts at
+    min_mask_pixels in the frame, or on the frame where its sum reaches min_accumulated_pixels.
+    """
+
+    def __init__(self, config: ObjectCloudConfig):
+        self.config = config
+        self.accumulated = np.zeros(MAX_INSTANCE_ID + 1, np.int64)
+        """Per id: mask pixels summed over its frames with >= min_sighting_pixels while it had no cloud."""
+        self.started_by_sum = np.zeros(MAX_INSTANCE_ID + 1, bool)
+        """Per id: its cloud was started by the sum (no frame had reached min_mask_pixels)."""
+
+    def count(self, instance: np.ndarray, has_cloud) -> tuple[dict[int, int], np.ndarray]:
+        """(mask pixels per id present, background excluded; sorted ids the frame counts for).
+        has_cloud: callable id -> whether the id has a cloud already. Adds to the sums."""
+        config = self.config
+        pixel_counts = mask_pixel_counts(instance)
+        growth = config.min_growth_pixels or config.min_mask_pixels
+        counted = []
+        for instance_id, pixels in pixel_counts.items():
+            if has_cloud(instance_id):
+                threshold = min(growth, config.min_sighting_pixels) if self.started_by_sum[instance_id] else growth
+                if pixels >= threshold:
+                    counted.append(instance_id)
+            elif pixels >= config.min_mask_pixels:
+                counted.append(instance_id)
+            elif config.min_accumulated_pixels > 0 and pixels >= config.min_sighting_pixels:
+                self.accumulated[instance_id] += pixels
+                if self.accumulated[instance_id] >= config.min_accumulated_pixels:
+                    self.started_by_sum[instance_id] = True
+                    counted.append(instance_id)
+        return pixel_counts, np.array(sorted(counted), dtype=np.int64)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The ids with a sum or a cloud started by one, and those (few ids of the 65536 used)."""
+        ids = np.flatnonzero((self.accumulated > 0) | self.started_by_sum)
+        return {"tally_ids": ids.astype(np.int64), "tally_accumulated": self.accumulated[ids],
+                "tally_started_by_sum": self.started_by_sum[ids]}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Checkpoints written before the tally existed hold none of it: every sum starts at 0."""
+        self.accumulated[:] = 0
+        self.started_by_sum[:] = False
+        if "tally_ids" in state:
+            ids = np.asarray(state["tally_ids"], np.int64)
+            self.accumulated[ids] = state["tally_accumulated"]
+            self.started_by_sum[ids] = state["tally_started_by_sum"]
+
+
 @dataclass
 class GrowthReport:
     """What one `integrate` call did."""
@@ -94,7 +154,7 @@ class GrowthReport:
     pixel_counts: dict[int, int]
     """Mask pixels per instance id present in the frame (background excluded)."""
     counted: np.ndarray
-    """Instance ids whose mask reached min_mask_pixels: their points were integrated (ascending)."""
+    """Instance ids the frame counts for (`SightingTally`): their points were integrated (ascending)."""
     grew: np.ndarray
     """Instance ids whose box changed this frame, new boxes included: resample their grids."""
     new_boxes: np.ndarray

@@ -3,7 +3,9 @@
 Per frame (`integrate`):
 
 1. Pixel counts: an object (instance id != 0) counts in a frame only if at least
-   `min_mask_pixels` (100) pixels carry its id. Objects that never count get no slot.
+   `min_mask_pixels` (100) pixels carry its id, or by the running sum of its smaller sightings
+   (`min_accumulated_pixels`; `kernels.host.pointcloud.SightingTally` states the rule). Objects
+   that never count get no slot.
 2. Back-projection: every pixel of a counted object with depth > 0 becomes a world point, unless
    it lies in a band behind the object's own depth edge (`behind_own_edge`): the pixel is farther
    by more than `edge_jump` (5 cm) than an adjacent (8-neighbour) pixel of the same id, or it
@@ -64,8 +66,8 @@ import numpy as np
 from kernels.common.camera import backproject_with_pixels
 from kernels.common.inputs import as_depth, as_intrinsics, as_label_image, as_pose
 from kernels.host.boxes import grow_boxes
-from kernels.host.pointcloud import (NEIGHBOUR_OFFSETS, GrowthReport, ObjectBoxes, ObjectCloudConfig, VoxelCloud,
-                                     accepted_voxels, check_object_frame, pack_keys, sort_cloud)
+from kernels.host.pointcloud import (NEIGHBOUR_OFFSETS, GrowthReport, ObjectBoxes, ObjectCloudConfig, SightingTally,
+                                     VoxelCloud, accepted_voxels, check_object_frame, pack_keys, sort_cloud)
 
 
 EIGHT_NEIGHBOURS = tuple((dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != (0, 0))
@@ -160,6 +162,7 @@ class ReferenceObjectClouds:
 
     def __init__(self, config: ObjectCloudConfig = ObjectCloudConfig()):
         self.config = config
+        self._tally = SightingTally(config)
         self._objects: list[_Object] = []
         self._slot_of_id: dict[int, int] = {}
         self._frame = 0
@@ -173,7 +176,7 @@ class ReferenceObjectClouds:
         instance = as_label_image(instance, depth.shape, "instance")
         camera = as_intrinsics(intrinsics)
         pose = as_pose(T_wc)
-        pixel_counts, counted = self.config.counted(instance, lambda i: int(i) in self._slot_of_id)
+        pixel_counts, counted = self._tally.count(instance, lambda i: int(i) in self._slot_of_id)
         for instance_id in counted:
             if int(instance_id) not in self._slot_of_id:
                 self._slot_of_id[int(instance_id)] = len(self._objects)
@@ -324,8 +327,8 @@ class ReferenceObjectClouds:
         try:
             return self._slot_of_id[int(instance_id)]
         except KeyError:
-            raise KeyError(f"instance id {instance_id} has no cloud (it never had >= "
-                           f"{self.config.min_mask_pixels} mask pixels in a frame)") from None
+            raise KeyError(f"instance id {instance_id} has no cloud (no frame counted for it: "
+                           f"never {self.config.min_mask_pixels} mask pixels in a frame, nor enough in sum)") from None
 
     def voxel_size_of(self, instance_id: int) -> float:
         return self._objects[self._slot(instance_id)].voxel_size

@@ -26,6 +26,7 @@ from kernels.host.pointcloud import (
     GrowthReport,
     ObjectBoxes,
     ObjectCloudConfig,
+    SightingTally,
     VoxelCloud,
     accepted_voxels,
     admit_disputed,
@@ -664,6 +665,7 @@ class ObjectClouds:
     def __init__(self, config: ObjectCloudConfig = ObjectCloudConfig(), device: str = "cpu",
                  initial_objects: int = 8):
         self.config = config
+        self._tally = SightingTally(config)
         self.device = wp.get_device(device)
         self.table_size = 1 << int(np.ceil(np.log2(2 * config.max_voxels)))
         self._max_probes = min(self.table_size, MAX_PROBES)
@@ -769,7 +771,7 @@ class ObjectClouds:
         pose = as_pose(T_wc)
         # The host needs the ids present to assign slots before the insertion launch, and the image
         # is on the host already: counting here costs ~1 ms and saves a device round trip.
-        pixel_counts, counted = self.config.counted(instance, lambda i: self._slot_of_id_host[i] >= 0)
+        pixel_counts, counted = self._tally.count(instance, lambda i: self._slot_of_id_host[i] >= 0)
         new_ids = [int(i) for i in counted if self._slot_of_id_host[i] < 0]
         for instance_id in new_ids:
             self._add_object(instance_id)
@@ -933,6 +935,7 @@ class ObjectClouds:
         state.update({f"host_{name}": np.array(getattr(self, name)) for name in self._HOST_STATE})
         state["host__instance_ids"] = np.array(self._instance_ids, np.int64)
         state["host_counters"] = np.array([self._slot_capacity, self._frame, self._epoch, self.table_size], np.int64)
+        state.update({f"host_{name}": value for name, value in self._tally.state_dict().items()})
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
@@ -950,6 +953,8 @@ class ObjectClouds:
         for name in self._HOST_STATE:
             setattr(self, name, np.array(state[f"host_{name}"]))
         self._instance_ids = [int(i) for i in state["host__instance_ids"]]
+        self._tally.load_state_dict({key[len("host_"):]: value for key, value in state.items()
+                                     if key.startswith("host_tally_")})
         self.slot_of_id = wp.array(self._slot_of_id_host, dtype=wp.int32, device=self.device)
         self._slot_capacity, self._frame, self._epoch = capacity, frame, epoch
         self._scratch = None
@@ -963,8 +968,8 @@ class ObjectClouds:
     def _slot(self, instance_id: int) -> int:
         slot = self._slot_of_id_host[int(instance_id)] if 0 < int(instance_id) <= MAX_INSTANCE_ID else -1
         if slot < 0:
-            raise KeyError(f"instance id {instance_id} has no cloud (it never had >= "
-                           f"{self.config.min_mask_pixels} mask pixels in a frame)")
+            raise KeyError(f"instance id {instance_id} has no cloud (no frame counted for it: "
+                           f"never {self.config.min_mask_pixels} mask pixels in a frame, nor enough in sum)")
         return int(slot)
 
     def set_object_frame(self, instance_id: int, rotation, translation) -> None:

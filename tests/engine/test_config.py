@@ -83,6 +83,8 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"meshing": {"support_min_peak_frac": 1.5}}, r"meshing.support_min_peak_frac: must be at most 1"),
     ({"objects": {"cloud_min_component_area_m2": -1}}, r"objects.cloud_min_component_area_m2: must be at least 0"),
     ({"model": {"rendered_depth": "centre"}}, r"model.rendered_depth: must be one of midpoint, sample"),
+    ({"objects": {"min_accumulated_pixels": -1}}, r"objects.min_accumulated_pixels: must be 0 \(off\)"),
+    ({"objects": {"min_sighting_pixels": 0}}, r"objects.min_sighting_pixels: must be positive"),
 ])
 def test_new_sections_are_validated(overrides, message):
     with pytest.raises(ConfigError, match=message):
@@ -99,8 +101,10 @@ def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
     assert (default.optim.finish_min_steps, faithful.optim.finish_min_steps) == (100, 0)
     assert default.meshing.cut_at_support and not faithful.meshing.cut_at_support
     assert default.sampling.other_objects_free_space_only and not faithful.sampling.other_objects_free_space_only
+    assert (default.objects.min_accumulated_pixels, faithful.objects.min_accumulated_pixels) == (500, 0)
     # Everything else is the fast preset's.
     assert dataclasses.replace(faithful, meshing=default.meshing,
+                               objects=dataclasses.replace(faithful.objects, min_accumulated_pixels=500),
                                model=dataclasses.replace(faithful.model, larger_base_resolutions=(32, 48)),
                                optim=dataclasses.replace(faithful.optim, finish_min_steps=100),
                                sampling=dataclasses.replace(faithful.sampling,

@@ -415,20 +415,25 @@ def test_a_size_class_change_keeps_the_surface(converged_mug):
         (error_before, error_after)
 
 
-def test_small_objects_are_skipped_with_a_log_line(smoke_scene, tmp_path):
+def _with_a_small_bowl(smoke_scene, folder, pixels=60):
+    """A copy of the smoke sequence whose masks keep at most `pixels` pixels of the bowl (id 3)."""
     import shutil
 
     import imageio.v3 as iio
 
-    sequence_dir = tmp_path / "seq0"
+    sequence_dir = folder / "seq0"
     shutil.copytree(smoke_scene / "seq0", sequence_dir)
-    shutil.copytree(smoke_scene / "meshes", tmp_path / "meshes")
-    instance_dir = sequence_dir / "semantic_instance"
-    for path in sorted(instance_dir.glob("*.png")):
+    shutil.copytree(smoke_scene / "meshes", folder / "meshes")
+    for path in sorted((sequence_dir / "semantic_instance").glob("*.png")):
         instance = iio.imread(path)
         rows, cols = np.nonzero(instance == 3)
-        instance[rows[60:], cols[60:]] = 0  # keep at most 60 pixels of the bowl
+        instance[rows[pixels:], cols[pixels:]] = 0
         iio.imwrite(path, instance)
+    return sequence_dir
+
+
+def test_small_objects_are_skipped_with_a_log_line(smoke_scene, tmp_path):
+    sequence_dir = _with_a_small_bowl(smoke_scene, tmp_path)  # 4 frames of 60 pixels: 240 < 500 in sum
     lines = []
     config = load_config(SMALL, optim={"steps_per_frame": 1}, background={"enabled": False})
     reconstruct(sequence_dir, tmp_path / "run", config=config, frames=4, progress=False, log=lines.append)
@@ -443,6 +448,26 @@ def test_small_objects_are_skipped_with_a_log_line(smoke_scene, tmp_path):
         has_file = (tmp_path / "run" / "meshes" / f"obj_{instance_id}.ply").exists()
         assert (row["status"] == "mesh") == has_file, row
         assert row["status"] in ("mesh", "below_pixel_threshold", "too_few_steps"), row
+
+
+def test_an_object_never_reaching_the_pixel_threshold_is_created_by_its_summed_sightings(smoke_scene, tmp_path):
+    """The bowl shows at most 60 mask pixels a frame (< 100): two frames' 120 create it, and it ends
+    with a mesh on the real bowl (without the sum, the paper's rule, it gets no model:
+    test_small_objects_are_skipped_with_a_log_line, whose 4 frames sum to less than 500)."""
+    from engine.evaluation.metrics import point_to_surface_distance
+
+    sequence_dir = _with_a_small_bowl(smoke_scene, tmp_path)
+    # one step a frame, then the end of the stream tops every object up to finish_min_steps (100)
+    config = load_config(SMALL, background={"enabled": False}, objects={"min_accumulated_pixels": 120},
+                         optim={"steps_per_frame": 1})
+    reconstruct(sequence_dir, tmp_path / "run", config=config, frames=8, progress=False)
+    rows = {row["instance_id"]: row for row in json.loads((tmp_path / "run" / "objects.json").read_text())["objects"]}
+    assert rows[3]["status"] == "mesh" and rows[3]["created_frame"] == 2, rows[3]  # counted in frames 1 and 2
+    assert rows[3]["sighting"]["max_mask_pixels"] <= 60
+    mesh = trimesh.load(tmp_path / "run" / "meshes" / "obj_3.ply", process=False)
+    distance = point_to_surface_distance(trimesh.load(tmp_path / "meshes" / "obj_3.ply", process=False),
+                                         np.asarray(mesh.vertices))
+    assert np.median(distance) < 0.01, np.median(distance)
 
 
 def test_reader_errors_surface_unchanged(smoke_scene, tmp_path):

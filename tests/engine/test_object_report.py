@@ -6,13 +6,13 @@ import pytest
 from engine.config import load_config
 from engine.object_report import Sighting, object_status, record_sightings, summary_lines
 
-CONFIG = load_config()  # min_mask_pixels 100, report_min_training_steps 40
+CONFIG = load_config()  # min_mask_pixels 100, min_sighting_pixels 20, min_accumulated_pixels 500, report_min_training_steps 40
 
 
 def sighting(pixels_per_frame):
     sightings = {}
     for frame, pixels in enumerate(pixels_per_frame):
-        record_sightings(sightings, frame, {7: pixels}, CONFIG.objects.min_mask_pixels)
+        record_sightings(sightings, frame, {7: pixels}, CONFIG.objects)
     return sightings[7]
 
 
@@ -21,14 +21,15 @@ def record(created_frame, trained_steps):
 
 
 def test_sightings_count_frames_in_view_and_over_the_threshold():
-    seen = sighting([30, 120, 99, 100])
+    seen = sighting([30, 120, 99, 100, 19])
     assert (seen.first_frame, seen.last_frame, seen.frames_in_view, seen.frames_over_threshold,
-            seen.max_mask_pixels) == (0, 3, 4, 2, 120)
+            seen.max_mask_pixels, seen.sighting_pixels) == (0, 4, 5, 2, 120, 349)
 
 
 @pytest.mark.parametrize("seen, model, has_mesh, status, words", [
     (None, None, False, "never_in_view", "no frame"),
     (sighting([40, 60]), None, False, "below_pixel_threshold", "at most 60"),
+    (sighting([40, 60, 10]), None, False, "below_pixel_threshold", "20 pixels or more sum to 100 (< 500)"),
     (sighting([40, 160]), None, False, "box_not_confirmed", "in 1 frames"),
     (sighting([160] * 80), record(69, 22), False, "too_few_steps", "frame 69 of 80"),
     (sighting([160] * 80), record(3, 154), False, "no_surface", "after 154 optimisation steps"),

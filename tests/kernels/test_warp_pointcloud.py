@@ -71,6 +71,9 @@ def assert_same_report(ours, expected):
     # a strict label vote, and none
     ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=50, max_foreign_ratio=0.5),
     ObjectCloudConfig(voxel_size=0.02, max_voxels=64, min_mask_pixels=100, max_foreign_ratio=0.0),
+    # objects started by their summed sightings (rectangles of 100-600 pixels under a 400 threshold)
+    ObjectCloudConfig(voxel_size=0.01, max_voxels=4096, min_mask_pixels=400, min_accumulated_pixels=500,
+                      min_sighting_pixels=120),
 ])
 def test_matches_reference_on_random_frames(backend, config):
     rng = np.random.default_rng(1)
@@ -90,6 +93,8 @@ def test_matches_reference_on_random_frames(backend, config):
         assert foreign.any()  # the vote was exercised (pixels of other ids over the same places)
     else:
         assert not foreign.any()
+    if config.min_accumulated_pixels:
+        assert reference._tally.started_by_sum.any()  # an object was started by its summed sightings
     if config.max_voxels == 64:
         assert coarsened > 0  # the bound was exercised
         assert all(len(clouds.cloud(i).keys) <= 64 for i in clouds.instance_ids)
@@ -317,6 +322,37 @@ def test_an_existing_object_grows_on_views_below_the_creation_threshold():
     np.testing.assert_array_equal(report.grew, [5])
     assert len(strict.integrate(*plane_frame(40), INTRINSICS, shifted).counted) == 0
     assert clouds.boxes().upper[0, 0] > strict.boxes().upper[0, 0] + 0.05
+
+
+@pytest.mark.parametrize("twin", ["warp", "reference"])
+def test_an_object_too_small_for_any_frame_starts_once_its_sightings_sum_up(twin):
+    config = ObjectCloudConfig(min_mask_pixels=100, min_accumulated_pixels=120, min_sighting_pixels=20, min_frames=2)
+    make = (lambda c: ObjectClouds(c, device("cpu"))) if twin == "warp" else ReferenceObjectClouds
+    clouds, paper = make(config), make(dataclasses.replace(config, min_accumulated_pixels=0))
+    counted = [list(clouds.integrate(*plane_frame(pixels), INTRINSICS, np.eye(4)).counted)
+               for pixels in (40, 19, 60, 30, 30)]
+    # 40 + 60 (19 is a speck and adds nothing); 30 more reaches 130; then 30 px frames count
+    assert counted == [[], [], [], [5], [5]]
+    np.testing.assert_array_equal(clouds.boxes().has_box, [True])  # seen in two frames: a box
+    assert all(len(paper.integrate(*plane_frame(pixels), INTRINSICS, np.eye(4)).counted) == 0
+               for pixels in (40, 19, 60, 30, 30, 99))
+    grown = make(config)  # an object that reached min_mask_pixels keeps the paper's growth threshold
+    grown.integrate(*plane_frame(100), INTRINSICS, np.eye(4))
+    assert len(grown.integrate(*plane_frame(30), INTRINSICS, np.eye(4)).counted) == 0
+
+
+def test_a_checkpoint_resumes_the_summed_sightings_and_one_without_them_loads():
+    config = ObjectCloudConfig(min_mask_pixels=100, min_accumulated_pixels=120, min_sighting_pixels=20)
+    first = ObjectClouds(config, device("cpu"))
+    for pixels in (40, 60):
+        first.integrate(*plane_frame(pixels), INTRINSICS, np.eye(4))
+    state = first.state_dict()
+    resumed = ObjectClouds(config, device("cpu"))
+    resumed.load_state_dict(state)
+    np.testing.assert_array_equal(resumed.integrate(*plane_frame(30), INTRINSICS, np.eye(4)).counted, [5])
+    legacy = ObjectClouds(config, device("cpu"))
+    legacy.load_state_dict({key: value for key, value in state.items() if not key.startswith("host_tally_")})
+    assert len(legacy.integrate(*plane_frame(30), INTRINSICS, np.eye(4)).counted) == 0  # the sum starts again
 
 
 @pytest.mark.parametrize("bad, message", [
