@@ -185,6 +185,11 @@ class ObjectConfig:
     min_sighting_pixels: int = 20
     """Fewest mask pixels of a frame that add to that sum and count for an object so created
     (smaller specks are label noise)."""
+    min_label_consistent_share: float = 0.2
+    """An object whose confirmed voxels (seen in cloud_min_frames frames) keep their label under
+    the label vote (`cloud_max_foreign_ratio`) in less than this share gets no mesh: the frames
+    that see those places label them otherwise, so its masks were spurious (a wrong id on a blob
+    of wall). Real objects keep 65-100 % on the presets (docs/quality.md); 0 = off."""
     box_margin_frac: float = 0.1
     """A grown box covers the new points plus this fraction of its extent."""
     voxel_size_m: float = 0.01
@@ -634,7 +639,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "meshing": {"clip_region": "cube", "carve_free_space": False, "refine_to_depth": False,
                     "cut_at_support": False},
         "model": {"larger_base_resolutions": []},
-        "objects": {"min_accumulated_pixels": 0},
+        "objects": {"min_accumulated_pixels": 0, "min_label_consistent_share": 0.0},
         "optim": {"finish_min_steps": 0},
         "sampling": {"other_objects_free_space_only": False},
     },
@@ -788,6 +793,9 @@ def validate(config: MapperConfig) -> None:
             raise ConfigError(f"{name}: must be 0 (never) or a positive number of frames, got {value}")
     if not config.meshing.clip_margin_m >= 0:
         raise ConfigError(f"meshing.clip_margin_m: must be at least 0, got {config.meshing.clip_margin_m}")
+    if not 0.0 <= config.objects.min_label_consistent_share <= 1.0:
+        raise ConfigError(f"objects.min_label_consistent_share: must lie in [0, 1], got "
+                          f"{config.objects.min_label_consistent_share}")
     if config.objects.min_accumulated_pixels < 0:
         raise ConfigError(f"objects.min_accumulated_pixels: must be 0 (off) or a number of pixels, got "
                           f"{config.objects.min_accumulated_pixels}")

@@ -24,7 +24,7 @@ from engine.keyframes import FrameStore, KeyframeBuffers, enlarged_boxes
 from engine.library.store import LibraryError
 from engine.budget import step_plan
 from engine.depth_refinement import DepthEvidence
-from engine.meshing import FreeSpaceEvidence, extract, extract_mesh
+from engine.meshing import Extraction, FreeSpaceEvidence, extract, extract_mesh
 from engine.methods.base import Capabilities, MethodError, StepReport, register_method
 from engine.object_report import OBJECTS_REPORT, Sighting, object_status, record_sightings
 from engine.objects import ObjectRecord, box_corners, box_in_cube, cube_transform
@@ -488,6 +488,10 @@ class Mapper:
         if meshing.carve_free_space or meshing.refine_to_depth or meshing.cut_at_support:
             depth_images, instances, poses = self._stored_frames()
         for instance_id, record in sorted(self.records.items()):
+            share = self._label_consistent_share(instance_id)
+            if share is not None and share < self.config.objects.min_label_consistent_share:
+                self._extractions[instance_id] = Extraction(None, float("nan"), float("nan"), outvoted_share=share)
+                continue
             region = None if meshing.clip_region == "cube" else self._mesh_region(record)
             slots = [slot for slot, _ in self.keyframes.candidates(instance_id)]
             free_space = self._free_space_evidence(slots, depth_images, poses) if meshing.carve_free_space else None
@@ -501,6 +505,19 @@ class Mapper:
                                                      close_cuts=meshing.close_cuts, free_space=free_space,
                                                      depth=depth, support_plane=support)
         return {instance_id: extraction.mesh for instance_id, extraction in self._extractions.items()}
+
+    def _label_consistent_share(self, instance_id: int) -> float | None:
+        """Share of the object's confirmed voxels (seen in cloud_min_frames frames) that the label
+        vote keeps; None without the vote or without a confirmed voxel."""
+        config = self.clouds.config
+        if config.max_foreign_ratio <= 0:
+            return None
+        cloud = self.clouds.cloud(instance_id)
+        confirmed = cloud.frames >= config.min_frames
+        if not confirmed.any():
+            return None
+        kept = confirmed & label_consistent(cloud.frames, cloud.foreign_frames, config)
+        return float(kept.sum() / confirmed.sum())
 
     def _stored_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Depth [slots, H, W], instance ids [slots, H, W] and T_wc [slots, 4, 4] of every frame
@@ -575,7 +592,8 @@ class Mapper:
             extraction = self._extractions.get(instance_id)
             has_mesh = extraction is not None and extraction.mesh is not None
             row = object_status(self.sightings.get(instance_id), record, has_mesh,
-                                "" if extraction is None else extraction.why_empty(), self.frames_seen, self.config)
+                                "" if extraction is None else extraction.why_empty(), self.frames_seen, self.config,
+                                outvoted=extraction is not None and extraction.outvoted_share is not None)
             if extraction is not None:
                 row["faces"] = 0 if extraction.mesh is None else len(extraction.mesh.faces)
                 row["components_dropped"] = extraction.components_dropped

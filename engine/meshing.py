@@ -51,11 +51,17 @@ class Extraction:
     """Their mean absolute shift, metres."""
     support_height_m: float | None = None
     """Height along up of the support plane the mesh was cut at, metres (None: not cut)."""
+    outvoted_share: float | None = None
+    """Set when the object was not meshed as a spurious mask: the share of its confirmed voxels
+    that kept their label under the label vote (objects.min_label_consistent_share)."""
 
     def why_empty(self) -> str:
         """Why `mesh` is None, in words (empty string when there is a mesh)."""
         if self.mesh is not None:
             return ""
+        if self.outvoted_share is not None:
+            return (f"spurious mask: {100 * self.outvoted_share:.0f} % of its confirmed voxels keep its label, "
+                    f"the frames that see the others label them otherwise")
         if self.occupancy_max <= OCCUPANCY_LEVEL:
             return f"no surface: occupancy below {OCCUPANCY_LEVEL} everywhere in its box (max {self.occupancy_max:.2f})"
         if self.occupancy_min > OCCUPANCY_LEVEL:

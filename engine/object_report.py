@@ -8,6 +8,9 @@ An object can end without a mesh for one of these reasons (`status` in objects.j
                          `objects.min_accumulated_pixels`
   box_not_confirmed      its mask reached the threshold, but its voxels never got a box (a voxel
                          counts once seen in `objects.cloud_min_frames` frames): no model was made
+  outvoted               a model was made, but the frames that see its confirmed voxels label
+                         them otherwise (its share kept by the label vote is under
+                         `objects.min_label_consistent_share`): a spurious mask, not meshed
   too_few_steps          a model was made, too late to train: fewer than
                          `meshing.report_min_training_steps` optimisation steps by the end
   no_surface             a model trained long enough, whose occupancy never crosses the level in
@@ -56,11 +59,13 @@ def record_sightings(sightings: dict[int, Sighting], frame_index: int, pixel_cou
         sighting.add(frame_index, int(pixels), objects.min_mask_pixels, objects.min_sighting_pixels)
 
 
-def object_status(sighting: Sighting | None, record, has_mesh: bool, why_empty: str, frames: int, config) -> dict:
+def object_status(sighting: Sighting | None, record, has_mesh: bool, why_empty: str, frames: int, config,
+                  outvoted: bool = False) -> dict:
     """objects.json row of one object (without its id and name): status, reason in words, facts.
 
     record: its engine.objects.ObjectRecord, None when no model was made; why_empty: the mesh
-    extraction's reason for an empty mesh (engine.meshing.Extraction.why_empty); config: MapperConfig."""
+    extraction's reason for an empty mesh (engine.meshing.Extraction.why_empty); config: MapperConfig;
+    outvoted: the extraction dropped the object as a spurious mask."""
     row = {"sighting": None if sighting is None else sighting.to_json(),
            "created_frame": None if record is None else record.created_frame,
            "trained_steps": None if record is None else record.trained_steps}
@@ -80,6 +85,8 @@ def object_status(sighting: Sighting | None, record, has_mesh: bool, why_empty: 
         status, reason = "box_not_confirmed", (f"its mask reached {threshold} pixels in "
                                                f"{sighting.frames_over_threshold} frames, but its voxels never "
                                                f"got a box (each needs {config.objects.cloud_min_frames} frames)")
+    elif outvoted:
+        status, reason = "outvoted", why_empty
     elif record.trained_steps < config.meshing.report_min_training_steps:
         status, reason = "too_few_steps", (f"created too late: at frame {record.created_frame} of {frames}, "
                                            f"{record.trained_steps} optimisation steps "

@@ -85,6 +85,7 @@ def test_tuples_keep_their_element_types_and_lengths():
     ({"model": {"rendered_depth": "centre"}}, r"model.rendered_depth: must be one of midpoint, sample"),
     ({"objects": {"min_accumulated_pixels": -1}}, r"objects.min_accumulated_pixels: must be 0 \(off\)"),
     ({"objects": {"min_sighting_pixels": 0}}, r"objects.min_sighting_pixels: must be positive"),
+    ({"objects": {"min_label_consistent_share": 1.5}}, r"objects.min_label_consistent_share: must lie in \[0, 1\]"),
 ])
 def test_new_sections_are_validated(overrides, message):
     with pytest.raises(ConfigError, match=message):
@@ -102,9 +103,11 @@ def test_presets_combine_and_paper_faithful_restores_the_paper_extraction():
     assert default.meshing.cut_at_support and not faithful.meshing.cut_at_support
     assert default.sampling.other_objects_free_space_only and not faithful.sampling.other_objects_free_space_only
     assert (default.objects.min_accumulated_pixels, faithful.objects.min_accumulated_pixels) == (500, 0)
+    assert (default.objects.min_label_consistent_share, faithful.objects.min_label_consistent_share) == (0.2, 0.0)
     # Everything else is the fast preset's.
     assert dataclasses.replace(faithful, meshing=default.meshing,
-                               objects=dataclasses.replace(faithful.objects, min_accumulated_pixels=500),
+                               objects=dataclasses.replace(faithful.objects, min_accumulated_pixels=500,
+                                                           min_label_consistent_share=0.2),
                                model=dataclasses.replace(faithful.model, larger_base_resolutions=(32, 48)),
                                optim=dataclasses.replace(faithful.optim, finish_min_steps=100),
                                sampling=dataclasses.replace(faithful.sampling,

@@ -450,13 +450,40 @@ def test_small_objects_are_skipped_with_a_log_line(smoke_scene, tmp_path):
         assert row["status"] in ("mesh", "below_pixel_threshold", "too_few_steps"), row
 
 
-def test_an_object_never_reaching_the_pixel_threshold_is_created_by_its_summed_sightings(smoke_scene, tmp_path):
-    """The bowl shows at most 60 mask pixels a frame (< 100): two frames' 120 create it, and it ends
-    with a mesh on the real bowl (without the sum, the paper's rule, it gets no model:
-    test_small_objects_are_skipped_with_a_log_line, whose 4 frames sum to less than 500)."""
+def _with_a_spurious_blob(sequence_dir, instance_id=9, frames=(0, 1), last_frame=8, side=12):
+    """Label a 12 px square of background `instance_id` in `frames`: a wrong id on a patch of the
+    floor or wall, which the frames up to `last_frame` see as background everywhere else."""
+    import imageio.v3 as iio
+
+    def images(frame):
+        return (sequence_dir / "semantic_instance" / f"semantic_instance_{frame}.png",
+                iio.imread(sequence_dir / "depth" / f"depth_{frame}.png"))
+
+    background = np.ones_like(iio.imread(images(0)[0]), bool)
+    for frame in range(last_frame):
+        path, depth = images(frame)
+        background &= (iio.imread(path) == 0) & (depth > 0)
+    height, width = background.shape
+    windows = [(v, u) for v in range(0, height - side, 4) for u in range(0, width - side, 4)
+               if background[v:v + side, u:u + side].all()]
+    v, u = min(windows, key=lambda w: (w[0] - height / 2) ** 2 + (w[1] - width / 2) ** 2)
+    for frame in frames:
+        path, _ = images(frame)
+        instance = iio.imread(path)
+        instance[v:v + side, u:u + side] = instance_id
+        iio.imwrite(path, instance)
+
+
+def test_small_and_spurious_objects(smoke_scene, tmp_path):
+    """Two masks the paper's rule gets wrong, in one run. The bowl shows at most 60 mask pixels a
+    frame (< 100): two frames' 120 create it, and it ends with a mesh on the real bowl (without the
+    sum, the paper's rule, it gets no model: test_small_objects_are_skipped_with_a_log_line, whose 4
+    frames sum to less than 500). A 144-pixel blob of id 9 on the background in frames 0 and 1 gets
+    a box, and is not meshed: the 6 frames after see its place as background."""
     from engine.evaluation.metrics import point_to_surface_distance
 
     sequence_dir = _with_a_small_bowl(smoke_scene, tmp_path)
+    _with_a_spurious_blob(sequence_dir)
     # one step a frame, then the end of the stream tops every object up to finish_min_steps (100)
     config = load_config(SMALL, background={"enabled": False}, objects={"min_accumulated_pixels": 120},
                          optim={"steps_per_frame": 1})
@@ -468,6 +495,10 @@ def test_an_object_never_reaching_the_pixel_threshold_is_created_by_its_summed_s
     distance = point_to_surface_distance(trimesh.load(tmp_path / "meshes" / "obj_3.ply", process=False),
                                          np.asarray(mesh.vertices))
     assert np.median(distance) < 0.01, np.median(distance)
+    assert rows[9]["created_frame"] == 1 and rows[9]["status"] == "outvoted", rows[9]
+    assert rows[9]["reason"].startswith("spurious mask: ")
+    assert not (tmp_path / "run" / "meshes" / "obj_9.ply").exists()
+    assert all(rows[i]["status"] == "mesh" for i in (1, 2, 3)), rows
 
 
 def test_reader_errors_surface_unchanged(smoke_scene, tmp_path):

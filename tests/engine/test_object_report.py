@@ -42,6 +42,14 @@ def test_each_object_without_a_mesh_gets_its_reason(seen, model, has_mesh, statu
     assert (row["created_frame"] is None) == (model is None)
 
 
+def test_a_spurious_mask_is_reported_as_outvoted():
+    from engine.meshing import Extraction
+
+    why = Extraction(None, float("nan"), float("nan"), outvoted_share=0.02).why_empty()
+    row = object_status(sighting([160] * 2), record(1, 154), False, why, 80, CONFIG, outvoted=True)
+    assert row["status"] == "outvoted" and row["reason"].startswith("spurious mask: 2 % of its confirmed voxels")
+
+
 def test_summary_lists_only_objects_without_a_mesh():
     report = {"objects": [
         {"instance_id": 1, "name": "table_1", "status": "mesh", "reason": ""},
