@@ -399,6 +399,33 @@ class MeshingConfig:
     support_min_peak_frac: float = 0.5
     """Smallest share of the touching points that must lie at that height (side contacts and
     occluders spread over heights)."""
+    mirror_symmetry: bool = True
+    """Complete what no keyframe shows of an object from what they show, by the object's mirror
+    symmetry (beyond the paper; engine/symmetry.py): vertical planes that map the object's observed
+    points onto each other (`mirror_min_support`) and put no surface where keyframe depth saw free
+    space (`mirror_max_contradiction`); lattice nodes no keyframe observes then take the occupancy
+    of their observed mirror images before marching cubes. On the tabletop demo whole CR@1cm 79.0
+    -> 85.1 % (the table 54.3 -> 75.6 %), on the room 32.1 -> 34.2 % (docs/quality.md, Mirror
+    symmetry)."""
+    mirror_max_planes: int = 2
+    """Mirror planes kept per object at most (the second perpendicular to the first)."""
+    mirror_min_support: float = 0.5
+    """Smallest share of an object's observed points whose mirror image lies within
+    `mirror_support_voxels` of an observed point, for a plane to be kept."""
+    mirror_max_contradiction: float = 0.05
+    """Largest share of the mirror images that keyframe depth saw through (free-space rule of
+    `free_space_tolerance_m`, `free_space_window_px`), for a plane to be kept."""
+    mirror_support_voxels: float = 1.5
+    """Distance within which a mirror image supports a plane, in voxels of the object's cloud
+    (`objects.voxel_size_m`, larger for objects whose cloud outgrew its voxel budget)."""
+    mirror_angle_step_deg: float = 5.0
+    """Step of the search over the plane normal's direction, degrees (halved around the best
+    planes)."""
+    mirror_observed_tau_m: float = 0.02
+    """A lattice node within this distance behind a keyframe's measured depth (or in front of it)
+    is observed and keeps the model's occupancy, metres (the evaluation's seen tau)."""
+    mirror_min_points: int = 50
+    """Fewest observed cloud points for a symmetry search (fewer: no plane)."""
     report_min_training_steps: int = 40
     """An object that ends without a mesh after fewer optimisation steps than this is reported as
     created too late (objects.json, the run summary) rather than as a model with no surface; it
@@ -637,7 +664,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # reproduced: one entry per extension. Combine with another preset: "fast+paper-faithful".
     "paper-faithful": {
         "meshing": {"clip_region": "cube", "carve_free_space": False, "refine_to_depth": False,
-                    "cut_at_support": False},
+                    "cut_at_support": False, "mirror_symmetry": False},
         "model": {"larger_base_resolutions": []},
         "objects": {"min_accumulated_pixels": 0, "min_label_consistent_share": 0.0},
         "optim": {"finish_min_steps": 0},
@@ -813,6 +840,19 @@ def validate(config: MapperConfig) -> None:
         raise ConfigError(f"meshing.refine_min_cos: must lie in [-1, 1], got {config.meshing.refine_min_cos}")
     if config.meshing.free_space_min_views < 1:
         raise ConfigError(f"meshing.free_space_min_views: must be at least 1, got {config.meshing.free_space_min_views}")
+    meshing = config.meshing
+    if meshing.mirror_max_planes not in (0, 1, 2):
+        raise ConfigError(f"meshing.mirror_max_planes: must be 0, 1 or 2, got {meshing.mirror_max_planes}")
+    for name in ("mirror_min_support", "mirror_max_contradiction"):
+        if not 0.0 <= getattr(meshing, name) <= 1.0:
+            raise ConfigError(f"meshing.{name}: must lie in [0, 1], got {getattr(meshing, name)}")
+    for name in ("mirror_support_voxels", "mirror_angle_step_deg"):
+        if not getattr(meshing, name) > 0:
+            raise ConfigError(f"meshing.{name}: must be above 0, got {getattr(meshing, name)}")
+    if not meshing.mirror_observed_tau_m >= 0:
+        raise ConfigError(f"meshing.mirror_observed_tau_m: must be at least 0, got {meshing.mirror_observed_tau_m}")
+    if meshing.mirror_min_points < 1:
+        raise ConfigError(f"meshing.mirror_min_points: must be at least 1, got {meshing.mirror_min_points}")
     if config.meshing.report_min_training_steps < 0:
         raise ConfigError(f"meshing.report_min_training_steps: must be at least 0, got "
                           f"{config.meshing.report_min_training_steps}")

@@ -32,6 +32,7 @@ from engine.preprocess import background_by_class, clean_frame
 from engine.priors import ObjectPriors, load_entries, size_class_of_entry
 from engine.size_classes import class_state_key, size_class_for
 from engine.support import SupportEvidence, support_height
+from engine.symmetry import MirrorEvidence, ObservedSpace, SymmetrySearch, find_mirror_planes
 from engine.training import ModelGroup, RayDraw, sync
 from kernels.common.camera import nearest_rigid
 from kernels.host.pointcloud import label_consistent
@@ -485,7 +486,7 @@ class Mapper:
         meshing = self.config.meshing
         self._extractions = {}
         depth_images = instances = poses = None
-        if meshing.carve_free_space or meshing.refine_to_depth or meshing.cut_at_support:
+        if meshing.carve_free_space or meshing.refine_to_depth or meshing.cut_at_support or meshing.mirror_symmetry:
             depth_images, instances, poses = self._stored_frames()
         for instance_id, record in sorted(self.records.items()):
             share = self._label_consistent_share(instance_id)
@@ -499,11 +500,13 @@ class Mapper:
                      if meshing.refine_to_depth else None)
             support = (self._support_plane(record, slots, depth_images, instances, poses)
                        if meshing.cut_at_support else None)
+            mirror = (self._mirror_evidence(record, slots, depth_images, poses, warp_device)
+                      if meshing.mirror_symmetry else None)
             self._extractions[instance_id] = extract(self.group_of(record), record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
                                                      min_component_area_frac=meshing.min_component_area_frac,
                                                      close_cuts=meshing.close_cuts, free_space=free_space,
-                                                     depth=depth, support_plane=support)
+                                                     depth=depth, support_plane=support, mirror=mirror)
         return {instance_id: extraction.mesh for instance_id, extraction in self._extractions.items()}
 
     def _label_consistent_share(self, instance_id: int) -> float | None:
@@ -554,16 +557,45 @@ class Mapper:
         height = support_height(evidence, corners_world.min(axis=0), corners_world.max(axis=0))
         return None if height is None else (up, height)
 
+    def _mirror_evidence(self, record: ObjectRecord, slots: list, depth: np.ndarray, pose: np.ndarray,
+                         warp_device: str) -> MirrorEvidence | None:
+        """The mirror planes of `record`'s object (engine.symmetry) from its cloud's observed voxels,
+        checked against its keyframes' free space; None when no plane passes."""
+        meshing = self.config.meshing
+        cloud = self.clouds.cloud(record.instance_id)
+        points = self._observed_points(record.instance_id, cloud)
+        views = [(depth[slot], pose[slot]) for slot in slots]
+        if points is None or not views:
+            return None
+        search = SymmetrySearch(up=np.asarray(meshing.support_up, np.float64),
+                                support_m=meshing.mirror_support_voxels * cloud.voxel_size,
+                                min_support=meshing.mirror_min_support,
+                                max_contradiction=meshing.mirror_max_contradiction,
+                                max_planes=meshing.mirror_max_planes, angle_step_deg=meshing.mirror_angle_step_deg,
+                                min_points=meshing.mirror_min_points)
+        free_space = self._free_space_evidence(slots, depth, pose)
+        planes = find_mirror_planes(points, lambda p: free_space.free(p, warp_device), search)
+        if not planes:
+            return None
+        return MirrorEvidence(planes, ObservedSpace(views, self.intrinsics, meshing.mirror_observed_tau_m))
+
+    def _observed_points(self, instance_id: int, cloud=None) -> np.ndarray | None:
+        """World points of the object's cloud voxels seen in objects.cloud_min_frames frames that the
+        label vote keeps; None when there are none."""
+        cloud = self.clouds.cloud(instance_id) if cloud is None else cloud
+        seen = (cloud.frames >= self.config.objects.cloud_min_frames) \
+            & label_consistent(cloud.frames, cloud.foreign_frames, self.clouds.config)
+        return cloud.points[seen] if seen.any() else None
+
     def _mesh_region(self, record: ObjectRecord) -> np.ndarray:
         """The part of `record`'s unit cube its mesh may occupy (meshing.clip_region 'box' or
         'observed'), cube coordinates (lower xyz, upper xyz)."""
         lower, upper = record.lower, record.upper
         cloud = self.clouds.cloud(record.instance_id) if self.config.meshing.clip_region == "observed" else None
         if cloud is not None:
-            seen = (cloud.frames >= self.config.objects.cloud_min_frames) \
-                & label_consistent(cloud.frames, cloud.foreign_frames, self.clouds.config)
-            if seen.any():
-                points = cloud.points[seen] @ record.rotation.T + record.translation
+            observed = self._observed_points(record.instance_id, cloud)
+            if observed is not None:
+                points = observed @ record.rotation.T + record.translation
                 margin = self.config.objects.box_margin_frac * (points.max(axis=0) - points.min(axis=0)) \
                     + 0.5 * cloud.voxel_size
                 lower = np.minimum(lower, points.min(axis=0) - margin)
@@ -603,6 +635,8 @@ class Mapper:
                 row["mean_refinement_mm"] = round(1000.0 * extraction.mean_refinement_m, 3)
                 row["support_height_m"] = (None if extraction.support_height_m is None
                                            else round(extraction.support_height_m, 4))
+                row["mirror_planes"] = [plane.to_json() for plane in extraction.mirror_planes]
+                row["nodes_mirrored"] = extraction.nodes_mirrored
             rows.append({"instance_id": instance_id, "name": self.object_names.get(instance_id), **row})
         return {"frames": self.frames_seen, "objects": rows,
                 "without_mesh": [row["instance_id"] for row in rows if row["status"] != "mesh"]}

@@ -10,7 +10,9 @@ With free-space evidence (`FreeSpaceEvidence`: the object's keyframes), lattice 
 depth saw through are emptied before marching cubes: a surface cannot stand where a camera saw
 past it to something farther away (floaters, surfaces that bulge towards the camera). With depth
 evidence (`engine.depth_refinement`), the vertices that keyframes show are then moved onto the
-measured depth. With a support plane (`engine.support`: the surface the object rests on), the
+measured depth. With mirror evidence (`engine.symmetry`: the object's symmetry planes), the
+lattice nodes no keyframe observes first take the occupancy of their observed mirror images. With a
+support plane (`engine.support`: the surface the object rests on), the
 occupancy below it is emptied first, so the mesh closes on the support instead of reaching under it.
 """
 import dataclasses
@@ -21,6 +23,7 @@ import trimesh
 from engine.depth_refinement import DepthEvidence, refine_to_depth
 from engine.objects import cube_to_world
 from engine.support import cut_below
+from engine.symmetry import MirrorEvidence, mirrored_occupancy
 from kernels.host.marching_cubes import OCCUPANCY_LEVEL
 from kernels.warp.marching_cubes import marching_cubes
 from kernels.warp.reprojection import seen_through_counts
@@ -43,6 +46,10 @@ class Extraction:
     """Disconnected pieces removed by the small-component rule."""
     area_dropped_m2: float = 0.0
     """Their total area, m^2."""
+    nodes_mirrored: int = 0
+    """Lattice nodes no keyframe observes that their mirror images raised above the surface level."""
+    mirror_planes: list = dataclasses.field(default_factory=list)
+    """The `engine.symmetry.MirrorPlane`s the lattice was completed with (empty: none)."""
     nodes_carved: int = 0
     """Lattice nodes emptied because keyframe depth saw through them (free-space evidence)."""
     vertices_refined: int = 0
@@ -129,7 +136,8 @@ def drop_small_components(mesh: trimesh.Trimesh, min_area_frac: float) -> tuple[
 def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_device: str = "cpu",
             region: np.ndarray | None = None, min_component_area_frac: float = 0.0,
             close_cuts: bool = False, free_space: FreeSpaceEvidence | None = None,
-            depth: DepthEvidence | None = None, support_plane: tuple | None = None) -> Extraction:
+            depth: DepthEvidence | None = None, support_plane: tuple | None = None,
+            mirror: MirrorEvidence | None = None) -> Extraction:
     """The 0.5-level set of one model's occupancy, in world coordinates, vertex-coloured.
 
     region: the part of the model's unit cube to mesh (lower xyz, upper xyz, cube coordinates;
@@ -143,6 +151,8 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     marching-cubes vertices as they are). Colours are read at the moved vertices.
     support_plane: (up [3], height m): empty the lattice below this horizontal plane, so the mesh
     closes on it (`engine.support.cut_below`; None: no cut).
+    mirror: complete the nodes no keyframe observes from their observed mirror images, inside
+    `region` (`engine.symmetry.mirrored_occupancy`; None or no planes: the model as is).
     """
     world_to_cube = group.models.transforms([slot])[0]
     side = lattice_side(world_to_cube, voxel_size_m, max_side)
@@ -157,8 +167,24 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
     cube_to_world_map = cube_to_world(world_to_cube)
     lattice_to_world = cube_to_world_map @ lattice_to_cube
     result = Extraction(None, float(occupancy.min()), float(occupancy.max()))
-    if free_space is not None or support_plane is not None:
+    mirroring = mirror is not None and len(mirror.planes) > 0
+    if free_space is not None or support_plane is not None or mirroring:
         nodes_world = grid @ cube_to_world_map[:3, :3].T + cube_to_world_map[:3, 3]
+    if mirroring:
+        bounds = np.asarray(region, np.float64) if clipped else np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+
+        def inside(points_world):
+            cube = points_world @ world_to_cube[:3, :3].T + world_to_cube[:3, 3]
+            return np.all((cube >= bounds[:3]) & (cube <= bounds[3:]), axis=1)
+
+        def query(points_world):
+            return group.kernels.query_points(group.models, points_world, slot, points_are_world=True,
+                                              with_color=False)[0]
+
+        flat, result.nodes_mirrored = mirrored_occupancy(occupancy.reshape(-1), nodes_world, mirror, query, inside,
+                                                         warp_device)
+        occupancy = flat.reshape(occupancy.shape).astype(occupancy.dtype, copy=False)
+        result.mirror_planes = list(mirror.planes)
     if free_space is not None:
         free = free_space.free(nodes_world, warp_device).reshape(occupancy.shape)
         result.nodes_carved = int(np.count_nonzero(free & (occupancy > OCCUPANCY_LEVEL)))

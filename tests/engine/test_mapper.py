@@ -107,6 +107,26 @@ def test_each_mesh_is_cut_at_the_surface_its_object_rests_on(full_run, smoke_sce
     assert on_objects >= 2
 
 
+def test_mirror_planes_pass_through_each_objects_axis(full_run, smoke_scene):
+    """meshing.mirror_symmetry: the smoke scene's objects (a table, a mug, a bowl) are mirror-
+    symmetric about vertical planes through their GT origin; every plane found passes within 1 cm
+    of it, and the table's completes lattice nodes its keyframes do not observe."""
+    out, _ = full_run
+    report = {row["instance_id"]: row for row in json.loads((out / "objects.json").read_text())["objects"]}
+    scene = json.loads((smoke_scene / "seq0" / "scene.json").read_text())
+    found = 0
+    for listed in scene["objects"]:
+        row = report[listed["instance_id"]]
+        origin = np.asarray(listed["T_world_object"], np.float64)[:3, 3]
+        for plane in row["mirror_planes"]:
+            found += 1
+            assert abs(np.dot(plane["normal"], origin) - plane["offset_m"]) < 0.01, (listed["name"], plane)
+            assert plane["contradiction"] <= load_config(SMALL).meshing.mirror_max_contradiction
+    table = report[next(listed["instance_id"] for listed in scene["objects"] if listed["category"] == "table")]
+    assert table["mirror_planes"] and table["nodes_mirrored"] > 0, "the table's symmetry completes it"
+    assert found >= 2
+
+
 def test_meshes_are_clipped_to_the_region_clip_region_names(full_run, smoke_scene):
     """The run's final state re-meshed with each meshing.clip_region: 'box' keeps every vertex in
     the object's box, 'observed' in the box grown over the object's seen voxels, 'cube' (the
