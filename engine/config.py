@@ -414,7 +414,8 @@ class MeshingConfig:
     `mirror_support_voxels` of an observed point, for a plane to be kept."""
     mirror_max_contradiction: float = 0.05
     """Largest share of the mirror images that keyframe depth saw through (free-space rule of
-    `free_space_tolerance_m`, `free_space_window_px`), for a plane to be kept."""
+    `free_space_tolerance_m`, `free_space_window_px`), above the share of the observed points
+    themselves that it saw through (the sensor's noise floor), for a plane to be kept."""
     mirror_support_voxels: float = 1.5
     """Distance within which a mirror image supports a plane, in voxels of the object's cloud
     (`objects.voxel_size_m`, larger for objects whose cloud outgrew its voxel budget)."""

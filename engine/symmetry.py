@@ -12,7 +12,9 @@ across the central half of the points' extent), then refines the best ones local
 *support* is the share of the observed points whose mirror image lies within `support_m` of an
 observed point; its *contradiction* the share of mirror images that keyframe depth saw through
 (the mirror image says "surface here", the camera saw past it). A plane is kept when its support is
-at least `min_support` and its contradiction at most `max_contradiction`; the second plane must
+at least `min_support` and its contradiction exceeds by at most `max_contradiction` the share of
+the observed points themselves that keyframes saw through (depth noise and spilled masks
+contradict true images as often; 0 on clean frames); the second plane must
 be perpendicular to the first (a rectangle's two axes; a solid of revolution has every plane
 through its axis, and two perpendicular ones map a quarter of it onto the rest).
 
@@ -54,6 +56,9 @@ class MirrorPlane:
     """Share of the observed points whose mirror image lies near an observed point."""
     contradiction: float
     """Share of the mirror images that keyframe depth saw through."""
+    contradiction_floor: float = 0.0
+    """Share of the observed points themselves that keyframe depth saw through (depth noise, mask
+    spill): the rate at which even a true mirror image is contradicted."""
 
     def reflect(self, points: np.ndarray) -> np.ndarray:
         points = np.asarray(points, np.float64)
@@ -61,7 +66,8 @@ class MirrorPlane:
 
     def to_json(self) -> dict:
         return {"normal": [round(float(v), 4) for v in self.normal], "offset_m": round(float(self.offset_m), 4),
-                "support": round(float(self.support), 3), "contradiction": round(float(self.contradiction), 3)}
+                "support": round(float(self.support), 3), "contradiction": round(float(self.contradiction), 3),
+                "contradiction_floor": round(float(self.contradiction_floor), 3)}
 
 
 @dataclasses.dataclass
@@ -140,9 +146,16 @@ def find_mirror_planes(points: np.ndarray, seen_through, search: SymmetrySearch)
                 best = plane
         return best
 
+    # Noisy depth and spilled masks put some of the object's own points where keyframes saw
+    # through: the mirror images of a true plane are contradicted as often, so a plane may exceed
+    # that floor by max_contradiction (0 on clean frames).
+    floor = float(np.mean(seen_through(points)))
+
     def passes(plane):
-        return plane is not None and plane.support >= search.min_support and \
-            plane.contradiction <= search.max_contradiction
+        if plane is None:
+            return False
+        plane.contradiction_floor = floor
+        return plane.support >= search.min_support and plane.contradiction <= floor + search.max_contradiction
 
     first = best_of(pool)
     if not passes(first):

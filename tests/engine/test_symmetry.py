@@ -93,6 +93,23 @@ def test_a_plane_that_puts_surface_where_cameras_saw_free_space_is_rejected():
         assert plane.contradiction <= SEARCH.max_contradiction
 
 
+def test_contradiction_is_measured_above_the_rate_at_which_the_points_themselves_are_contradicted():
+    """Noisy depth contradicts a share of any surface points, the object's own included: the box's
+    two planes pass with every point, image or not, also seen through at random 20 % of the time."""
+    local = visible_surface_points([((-0.2, -0.15, 0.0), (0.2, 0.15, 0.3))], [UP, (0, -1, 0), (1, 0, 0)])
+    rng = np.random.default_rng(0)
+
+    def noisy_free(points):  # the space around the box seen empty, and 20 % of anything at random
+        around = ~np.all(np.abs(points - (0.0, 0.0, 0.15)) < (0.21, 0.16, 0.16), axis=1)
+        return around | (rng.random(len(points)) < 0.2)
+
+    planes = find_mirror_planes(local, noisy_free, SEARCH)
+    assert planes, "the noise floor is subtracted"
+    assert all(0.15 < plane.contradiction_floor < 0.25 and plane.contradiction > SEARCH.max_contradiction
+               for plane in planes)
+    assert len(planes) == 2 and all(max(abs(plane.normal[:2])) > np.cos(np.radians(2.6)) for plane in planes)
+
+
 def test_too_few_points_or_no_planes_asked_give_none():
     points = visible_surface_points([((-0.2, -0.15, 0.0), (0.2, 0.15, 0.3))], [UP])
     assert find_mirror_planes(points[:10], never_free, SEARCH) == []
