@@ -131,3 +131,33 @@ def test_bad_inputs_are_clear_errors():
         run_train_step(kernels, {**params}, slots, rays, LossConfig(), grads={
             name: as_ndarray(np.zeros_like(params[name]), ti.f32) for name in
             ("grid_shape", "grid_color", "mlp_geometry", "mlp_color")})
+
+
+def test_point_queries_of_any_length_match_the_reference_and_reuse_a_few_work_arrays():
+    """`query_points` pads each launch to a power of two: calls with many distinct point counts (a
+    mesh's vertices, every lattice) match the reference and keep one set of work arrays per
+    padded size, not one per count (each set is up to a GB at full chunks)."""
+    import types
+
+    from kernels.taichi.field.interface import MIN_QUERY_BUCKET
+
+    params, _, _ = make_case(seed=2, capacity=3, slots=[0, 1], rays=4)
+    host = rounded(params, ti.f64)
+    kernels = build_kernels(SPEC, ti.f64)
+    device = upload({**host, "points": np.zeros((1, 3))}, ti.f64)
+    models = types.SimpleNamespace(**{name: device[name] for name in
+                                      ("grid_shape", "grid_color", "mlp_geometry", "mlp_color", "world_to_cube")})
+    def query_shapes():  # the kernel set is shared with the other tests of the session
+        return {key[1] for key in kernels.buffers._arrays if key[0] == "query_occupancy"}
+
+    before = query_shapes()
+    rng = np.random.default_rng(5)
+    counts = [1, 7, 700, MIN_QUERY_BUCKET, MIN_QUERY_BUCKET + 1, 1500, 2047, 3000]
+    for count in counts:
+        points = rng.uniform(-0.1, 1.1, size=(count, 3))
+        occupancy, rgb = kernels.query_points(models, points, 1, points_are_world=False)
+        expected_occupancy, expected_rgb = training.query(SPEC, host, points, np.ones(count, np.int32), False)
+        assert occupancy.shape == (count,) and rgb.shape == (count, 3)
+        assert relative_error(occupancy, expected_occupancy) < TOLERANCE[ti.f64]
+        assert relative_error(rgb, expected_rgb) < TOLERANCE[ti.f64]
+    assert query_shapes() - before <= {(MIN_QUERY_BUCKET,), (2 * MIN_QUERY_BUCKET,), (4 * MIN_QUERY_BUCKET,)}

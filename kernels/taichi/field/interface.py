@@ -19,6 +19,8 @@ QUERY_CHUNK = 1 << 21
 QUERY_SCRATCH_FLOATS = QUERY_CHUNK * 130
 """Scratch floats one query launch of `query_points` may use: wider models (the 128-wide MLP
 background, ~850 floats per point) query fewer points per launch."""
+MIN_QUERY_BUCKET = 1 << 10
+"""Fewest points a query launch is padded to (`query_points`)."""
 
 
 class NeuralFieldKernels:
@@ -218,15 +220,21 @@ class NeuralFieldKernels:
         scratch_per_point = self.geometry.activation_width + self.color.activation_width
         chunk_points = max(1, min(QUERY_CHUNK, QUERY_SCRATCH_FLOATS // scratch_per_point))
         for start in range(0, len(points), chunk_points):
-            chunk = np.ascontiguousarray(points[start:start + chunk_points], self.numpy_dtype)
-            index = ti.ndarray(ti.i32, (len(chunk),))
+            count = min(chunk_points, len(points) - start)
+            # The work arrays are cached by shape (Buffers): every distinct chunk length would keep
+            # its own set, up to a GB of scratch each, for the process's life. Lengths padded to a
+            # power of two (at least MIN_QUERY_BUCKET) bound them to a few sizes.
+            padded = min(chunk_points, max(MIN_QUERY_BUCKET, 1 << max(count - 1, 0).bit_length()))
+            chunk = np.zeros((padded, 3), self.numpy_dtype)
+            chunk[:count] = points[start:start + count]
+            index = ti.ndarray(ti.i32, (padded,))
             index.fill(slot)
             points_device = ti.ndarray(self.dtype, chunk.shape)
             points_device.from_numpy(chunk)
             occ, col = self.query(models.grid_shape, models.grid_color, models.mlp_geometry, models.mlp_color,
                                   models.world_to_cube, points_device, index, points_are_world, with_color)
-            occupancy[start:start + len(chunk)] = occ.to_numpy()[: len(chunk)]
-            rgb[start:start + len(chunk)] = col.to_numpy()[: len(chunk)]
+            occupancy[start:start + count] = occ.to_numpy()[:count]
+            rgb[start:start + count] = col.to_numpy()[:count]
         return occupancy, rgb
 
     def embed(self, grid, points_cube, object_index):
