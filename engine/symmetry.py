@@ -136,10 +136,15 @@ def find_mirror_planes(points: np.ndarray, seen_through, search: SymmetrySearch)
     pool = sorted(candidates + refined, key=lambda c: -c[0])
 
     def best_of(pool):
+        planes = [MirrorPlane(normal_at(degrees), float(offset), support, 0.0)
+                  for support, degrees, offset, _ in pool[:CANDIDATES_CHECKED]]
+        if not planes:
+            return None
+        # every candidate's images in one reprojection (a launch per view, not per candidate)
+        free = np.asarray(seen_through(np.concatenate([plane.reflect(points) for plane in planes])))
         best = None
-        for support, degrees, offset, _ in pool[:CANDIDATES_CHECKED]:
-            plane = MirrorPlane(normal_at(degrees), float(offset), support, 0.0)
-            plane.contradiction = float(np.mean(seen_through(plane.reflect(points))))
+        for plane, free_images in zip(planes, free.reshape(len(planes), len(points))):
+            plane.contradiction = float(np.mean(free_images))
             # Contradiction weighs double: a plane that puts surface where a camera saw free space
             # is wrong however well the rest matches.
             if best is None or plane.support - 2 * plane.contradiction > best.support - 2 * best.contradiction:
