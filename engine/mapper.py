@@ -500,7 +500,7 @@ class Mapper:
                      if meshing.refine_to_depth else None)
             support = (self._support_plane(record, slots, depth_images, instances, poses)
                        if meshing.cut_at_support else None)
-            mirror = (self._mirror_evidence(record, slots, depth_images, poses, warp_device)
+            mirror = (self._mirror_evidence(record, slots, depth_images, poses, warp_device, free_space)
                       if meshing.mirror_symmetry else None)
             self._extractions[instance_id] = extract(self.group_of(record), record.slot, meshing.voxel_size_m,
                                                      meshing.max_lattice_side, warp_device, region=region,
@@ -558,9 +558,10 @@ class Mapper:
         return None if height is None else (up, height)
 
     def _mirror_evidence(self, record: ObjectRecord, slots: list, depth: np.ndarray, pose: np.ndarray,
-                         warp_device: str) -> MirrorEvidence | None:
+                         warp_device: str, free_space: FreeSpaceEvidence | None) -> MirrorEvidence | None:
         """The mirror planes of `record`'s object (engine.symmetry) from its cloud's observed voxels,
-        checked against its keyframes' free space; None when no plane passes."""
+        checked against its keyframes' free space (`free_space`, the carving's; built here when
+        carving is off); None when no plane passes."""
         meshing = self.config.meshing
         cloud = self.clouds.cloud(record.instance_id)
         points = self._observed_points(record.instance_id, cloud)
@@ -573,7 +574,8 @@ class Mapper:
                                 max_contradiction=meshing.mirror_max_contradiction,
                                 max_planes=meshing.mirror_max_planes, angle_step_deg=meshing.mirror_angle_step_deg,
                                 min_points=meshing.mirror_min_points)
-        free_space = self._free_space_evidence(slots, depth, pose)
+        if free_space is None:
+            free_space = self._free_space_evidence(slots, depth, pose)
         planes = find_mirror_planes(points, lambda p: free_space.free(p, warp_device), search)
         if not planes:
             return None

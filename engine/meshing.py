@@ -183,7 +183,7 @@ def extract(group, slot: int, voxel_size_m: float, max_side: int = 256, warp_dev
 
         flat, result.nodes_mirrored = mirrored_occupancy(occupancy.reshape(-1), nodes_world, mirror, query, inside,
                                                          warp_device)
-        occupancy = flat.reshape(occupancy.shape).astype(occupancy.dtype, copy=False)
+        occupancy = flat.reshape(occupancy.shape)
         result.mirror_planes = list(mirror.planes)
     if free_space is not None:
         free = free_space.free(nodes_world, warp_device).reshape(occupancy.shape)

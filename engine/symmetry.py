@@ -37,11 +37,17 @@ from kernels.warp.reprojection import seen_through_counts
 CANDIDATES_REFINED = 8
 """Best coarse candidates refined locally (angle and offset) before the final choice."""
 CANDIDATES_CHECKED = 40
-"""Best-supported candidates whose contradiction is measured (a Warp reprojection each)."""
+"""Best-supported candidates whose contradiction is measured (their images in one reprojection)."""
 OFFSETS = 31
 """Coarse offsets tried per angle, across the central half of the points' extent."""
 PERPENDICULAR_COS = 0.1
 """|cos| between the two planes' normals at most this (within ~6 degrees of perpendicular)."""
+
+
+def reflect(points: np.ndarray, normal: np.ndarray, offset_m: float) -> np.ndarray:
+    """Points [N, 3] mirrored in the plane normal . x = offset_m (unit normal)."""
+    points = np.asarray(points, np.float64)
+    return points - 2.0 * (points @ normal - offset_m)[:, None] * normal
 
 
 @dataclasses.dataclass
@@ -61,8 +67,7 @@ class MirrorPlane:
     spill): the rate at which even a true mirror image is contradicted."""
 
     def reflect(self, points: np.ndarray) -> np.ndarray:
-        points = np.asarray(points, np.float64)
-        return points - 2.0 * (points @ self.normal - self.offset_m)[:, None] * self.normal
+        return reflect(points, self.normal, self.offset_m)
 
     def to_json(self) -> dict:
         return {"normal": [round(float(v), 4) for v in self.normal], "offset_m": round(float(self.offset_m), 4),
@@ -108,8 +113,7 @@ def find_mirror_planes(points: np.ndarray, seen_through, search: SymmetrySearch)
     tree = cKDTree(points)
 
     def support_of(normal, offset):
-        images = points - 2.0 * (points @ normal - offset)[:, None] * normal
-        distance, _ = tree.query(images, distance_upper_bound=search.support_m)
+        distance, _ = tree.query(reflect(points, normal, offset), distance_upper_bound=search.support_m)
         return float(np.isfinite(distance).mean())
 
     first_axis, second_axis = _horizontal_basis(search.up)
@@ -135,8 +139,13 @@ def find_mirror_planes(points: np.ndarray, seen_through, search: SymmetrySearch)
             refined.append((support_of(normal, offset + d_offset), degrees + d_angle, offset + d_offset, step))
     pool = sorted(candidates + refined, key=lambda c: -c[0])
 
+    # Noisy depth and spilled masks put some of the object's own points where keyframes saw
+    # through: the mirror images of a true plane are contradicted as often, so a plane may exceed
+    # that floor by max_contradiction (0 on clean frames).
+    floor = float(np.mean(seen_through(points)))
+
     def best_of(pool):
-        planes = [MirrorPlane(normal_at(degrees), float(offset), support, 0.0)
+        planes = [MirrorPlane(normal_at(degrees), float(offset), support, 0.0, floor)
                   for support, degrees, offset, _ in pool[:CANDIDATES_CHECKED]]
         if not planes:
             return None
@@ -151,16 +160,9 @@ def find_mirror_planes(points: np.ndarray, seen_through, search: SymmetrySearch)
                 best = plane
         return best
 
-    # Noisy depth and spilled masks put some of the object's own points where keyframes saw
-    # through: the mirror images of a true plane are contradicted as often, so a plane may exceed
-    # that floor by max_contradiction (0 on clean frames).
-    floor = float(np.mean(seen_through(points)))
-
     def passes(plane):
-        if plane is None:
-            return False
-        plane.contradiction_floor = floor
-        return plane.support >= search.min_support and plane.contradiction <= floor + search.max_contradiction
+        return plane is not None and plane.support >= search.min_support and \
+            plane.contradiction <= plane.contradiction_floor + search.max_contradiction
 
     first = best_of(pool)
     if not passes(first):
